@@ -1,0 +1,1 @@
+"""Benchmarks of bilateral_slice and gave: `python -m bench --help`."""

@@ -1,0 +1,85 @@
+"""python -m bench op [--device cpu|cuda] [--configs llt,hdrnet] [--compile-reference]
+
+Prints a Markdown table and writes it, with the raw numbers as JSON, under
+bench/results/<machine>/ (the card or the CPU).
+"""
+
+import argparse
+import json
+import os
+import sys
+
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    op = sub.add_parser("op", help="time and memory of the op, every backend side by side")
+    op.add_argument("--device", default="cpu")
+    op.add_argument("--configs", default=None,
+                    help="comma-separated names (default: all of the device's configs)")
+    op.add_argument("--compile-reference", action="store_true",
+                    help="also time torch.compile of the reference")
+    op.add_argument("--warmup", type=int, default=3)
+    op.add_argument("--repeat", type=int, default=10)
+    op.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
+    return p
+
+
+def run_op(args):
+    import torch
+
+    from . import configs, op, system
+
+    device = torch.device(args.device)
+    table = configs.configs_for(device.type)
+    names = args.configs.split(",") if args.configs else list(table)
+    unknown = [n for n in names if n not in table]
+    if unknown:
+        sys.exit(f"unknown config(s) {unknown}; choose from {list(table)}")
+    info = system.describe(device)
+    ceilings = op.measure_ceilings(device)
+    rows = []
+    for name in names:
+        cfg = table[name]
+        rows += op.run_config(cfg, device, compile_reference=args.compile_reference,
+                              warmup=args.warmup, repeat=args.repeat,
+                              progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True))
+    text = [f"# bilateral_slice op benchmark ({device.type})", "", system.markdown_header(info), ""]
+    text += [f"- {table[n].label()}" for n in names] + [""]
+    text.append(op.markdown(rows, gpu=device.type == "cuda"))
+    result = {"system": info, "configs": {n: vars(table[n]) for n in names}, "rows": rows}
+    if ceilings:
+        result["ceilings"] = ceilings
+        result["floors"] = {n: op.floors(table[n], ceilings) for n in names}
+        text += ["", f"Measured ceilings: copy {ceilings['copy_gbps']:.0f} GB/s (read+write), "
+                 f"fp32 matmul {ceilings['fp32_tflops']:.1f} TFLOP/s.", "",
+                 "| config | fwd floor ms (memory / compute) | bwd floor ms (memory / compute) |",
+                 "|---|---|---|"]
+        for n in names:
+            f = result["floors"][n]
+            text.append(f"| {n} | {f['forward_memory_floor_ms']:.3f} / {f['forward_compute_floor_ms']:.3f}"
+                        f" | {f['backward_memory_floor_ms']:.3f} / {f['backward_compute_floor_ms']:.3f} |")
+    markdown = "\n".join(text) + "\n"
+    print(markdown)
+    out = args.out or os.path.join(RESULTS, system.machine_slug(info))
+    os.makedirs(out, exist_ok=True)
+    stem = os.path.join(out, f"op_{device.type}")
+    with open(stem + ".md", "w") as f:
+        f.write(markdown)
+    with open(stem + ".json", "w") as f:
+        json.dump(result, f, indent=2)
+    print(f"[bench] wrote {stem}.md and {stem}.json", file=sys.stderr)
+
+
+def main():
+    args = _parser().parse_args()
+    if args.command == "op":
+        run_op(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+"""What a benchmark ran on: the card or CPU and the library versions."""
+
+import os
+import platform
+import re
+
+import torch
+
+
+def cpu_name():
+    try:
+        with open("/proc/cpuinfo") as f:
+            m = re.search(r"model name\s*:\s*(.+)", f.read())
+        return m.group(1).strip() if m else platform.processor()
+    except OSError:
+        return platform.processor()
+
+
+def warp_version():
+    try:
+        import warp
+
+        return warp.config.version
+    except ImportError:
+        return None
+
+
+def describe(device):
+    device = torch.device(device)
+    info = {
+        "device": str(device),
+        "cpu": cpu_name(),
+        "cpu_threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
+        "torch": torch.__version__,
+        "cuda": torch.version.cuda,
+        "warp": warp_version(),
+        "python": platform.python_version(),
+    }
+    if device.type == "cuda":
+        p = torch.cuda.get_device_properties(device)
+        info["gpu"] = p.name
+        info["gpu_memory_gib"] = round(p.total_memory / 2**30, 1)
+        info["sm_count"] = p.multi_processor_count
+    return info
+
+
+def machine_slug(info):
+    """A folder name for results: the card or the CPU, with the thread count."""
+    name = info.get("gpu") or f"{info['cpu']}-{info['cpu_threads']}threads"
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-")
+
+
+def markdown_header(info):
+    if "gpu" in info:
+        hw = f"{info['gpu']} ({info['gpu_memory_gib']} GiB, {info['sm_count']} SMs)"
+    else:
+        hw = f"{info['cpu']}, {info['cpu_threads']} threads"
+    return (f"Hardware: {hw}. torch {info['torch']}, CUDA {info['cuda']}, "
+            f"warp {info['warp']}, Python {info['python']}.")

@@ -1,0 +1,80 @@
+"""Which backends can run where, and what "auto" means."""
+
+import importlib.util
+import os
+
+import torch
+
+from . import _extension
+
+BACKENDS = ("native", "warp", "reference")
+AUTO_ORDER = ("native", "warp", "reference")
+ENV_BACKEND = "BILATERAL_SLICE_BACKEND"
+
+NATIVE_CPU_DTYPES = (torch.float32, torch.float64)
+NATIVE_CUDA_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
+WARP_DTYPES = (torch.float32, torch.float64)
+
+
+class BackendUnavailableError(RuntimeError):
+    """The requested backend cannot run here; the message says why and how to get it."""
+
+
+def _warp_cuda_ok():
+    import warp as wp
+
+    wp.init()
+    return wp.is_cuda_available()
+
+
+def unavailable_reason(backend, device, dtype=None):
+    """None when `backend` can run on `device` (and `dtype`); else the reason why not."""
+    device = torch.device(device)
+    if backend not in BACKENDS:
+        return f"unknown backend {backend!r}; choose one of {('auto',) + BACKENDS}"
+    if device.type not in ("cpu", "cuda"):
+        return f"device type {device.type!r} is not supported (cpu or cuda)"
+    if backend == "reference":
+        return None
+    if backend == "native":
+        if _extension.C is None:
+            return _extension.UNAVAILABLE_REASON
+        if device.type == "cuda" and not _extension.HAS_CUDA:
+            return ("the compiled extension was built without CUDA (CPU torch or no CUDA "
+                    "toolkit at build time); rebuild with a CUDA torch and nvcc, "
+                    "BILATERAL_SLICE_FORCE_CUDA=1")
+        dtypes = NATIVE_CUDA_DTYPES if device.type == "cuda" else NATIVE_CPU_DTYPES
+        if dtype is not None and dtype not in dtypes:
+            return f"the native {device.type} kernel supports {[str(d) for d in dtypes]}, not {dtype}"
+        return None
+    # warp
+    if importlib.util.find_spec("warp") is None:
+        return "warp-lang is not installed: pip install warp-lang (or the [warp] extra)"
+    if dtype is not None and dtype not in WARP_DTYPES:
+        return f"the warp kernels support {[str(d) for d in WARP_DTYPES]}, not {dtype}"
+    if device.type == "cuda" and not _warp_cuda_ok():
+        return "warp-lang sees no CUDA device (driver or warp build without CUDA)"
+    return None
+
+
+def available_backends(device="cpu", dtype=None):
+    """The backends that can run on `device` (and `dtype`) here, in "auto"'s order."""
+    return [b for b in AUTO_ORDER if unavailable_reason(b, device, dtype) is None]
+
+
+def resolve_backend(backend, device, dtype=None):
+    """The concrete backend to use; raises BackendUnavailableError with the reason."""
+    if backend == "auto":
+        forced = os.environ.get(ENV_BACKEND)
+        if forced and forced != "auto":
+            backend = forced
+        else:
+            for candidate in AUTO_ORDER:
+                if unavailable_reason(candidate, device, dtype) is None:
+                    return candidate
+    reason = unavailable_reason(backend, device, dtype)
+    if reason is not None:
+        raise BackendUnavailableError(
+            f"bilateral_slice: backend {backend!r} is not available on {device}: {reason}"
+        )
+    return backend

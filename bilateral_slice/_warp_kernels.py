@@ -1,0 +1,309 @@
+"""Warp kernels of bilateral_slice (CPU and CUDA), with hand-written backward kernels.
+
+The same geometry as csrc/bilateral_slice/geometry.h (docs/semantics.md):
+- forward: one thread per pixel, the coefficients blended from the eight grid taps
+  channel by channel and applied at once, never stored;
+- backward_pixels: one thread per pixel for the input and guide gradients;
+- backward_grid: a gather, one thread per grid element column (b, c, gy, gx) summing
+  over the pixels whose taps touch that cell, in a fixed order: no atomics, no races,
+  the same bits every run.
+Kernels are generic over float32/float64 and compile on first use into Warp's cache.
+"""
+
+from typing import Any
+
+import torch
+import warp as wp
+
+wp.config.quiet = True  # no banner or per-module compile messages in users' logs
+
+_INT32_MAX = 2**31 - 1
+_initialized = False
+
+
+def _init():
+    global _initialized
+    if not _initialized:
+        wp.init()
+        _initialized = True
+
+
+@wp.func
+def axis_tap(x: int, size: int, cells: int, one: Any):
+    """Taps (i0, i1) and the weight t of i1 on one spatial axis (weight of i0 is 1 - t)."""
+    u = (type(one)(x) + one * type(one)(0.5)) * type(one)(cells) / type(one)(size) - one * type(one)(0.5)
+    f = wp.floor(u)
+    k = int(f)
+    return wp.clamp(k, 0, cells - 1), wp.clamp(k + 1, 0, cells - 1), u - f
+
+
+@wp.func
+def depth_taps(guide: Any, GD: int, llt: int):
+    """(i0, i1, w0, w1, dw0, dw1) on the depth axis; dw = d weight / d guide."""
+    one = type(guide)(1.0)
+    zero = type(guide)(0.0)
+    gd = type(guide)(GD)
+    z = guide * gd
+    i0 = int(0)
+    i1 = int(0)
+    w0 = zero
+    w1 = zero
+    dw0 = zero
+    dw1 = zero
+    if z != z:  # NaN guide: NaN out
+        w0 = z
+        w1 = z
+        dw0 = z
+        dw1 = z
+    elif llt != 0:
+        if z > -one and z < gd:
+            f = wp.floor(z)
+            t = z - f
+            k = int(f)
+            if k >= 0:
+                i0 = k
+                w0 = one - t
+                dw0 = -gd
+            if k + 1 < GD:
+                i1 = k + 1
+                w1 = t
+                dw1 = gd
+    else:
+        z = wp.clamp(z - one * type(guide)(0.5), -one, gd)
+        f = wp.floor(z)
+        t = z - f
+        k = int(f)
+        i0 = wp.clamp(k, 0, GD - 1)
+        i1 = wp.clamp(k + 1, 0, GD - 1)
+        w0 = one - t
+        w1 = t
+        dw0 = -gd
+        dw1 = gd
+    return i0, i1, w0, w1, dw0, dw1
+
+
+@wp.func
+def blend8(grid: wp.array(dtype=Any, ndim=4), b: int, c: int, z0: int, z1: int, y0: int,
+           y1: int, x0: int, x1: int, wz0: Any, wz1: Any, ty: Any, tx: Any):
+    # grid is (B, Cg, GD, GH*GW); y0, y1 come premultiplied by GW.
+    one = type(ty)(1.0)
+    row00 = (one - tx) * grid[b, c, z0, y0 + x0] + tx * grid[b, c, z0, y0 + x1]
+    row01 = (one - tx) * grid[b, c, z0, y1 + x0] + tx * grid[b, c, z0, y1 + x1]
+    row10 = (one - tx) * grid[b, c, z1, y0 + x0] + tx * grid[b, c, z1, y0 + x1]
+    row11 = (one - tx) * grid[b, c, z1, y1 + x0] + tx * grid[b, c, z1, y1 + x1]
+    return wz0 * ((one - ty) * row00 + ty * row01) + wz1 * ((one - ty) * row10 + ty * row11)
+
+
+@wp.kernel
+def forward_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dtype=Any, ndim=3),
+                   inp: wp.array(dtype=Any, ndim=4), out: wp.array(dtype=Any, ndim=4),
+                   GH: int, GW: int, kin: int, kout: int, has_offset: int, llt: int):
+    b, y, x = wp.tid()
+    GD = grid.shape[2]
+    H = guide.shape[1]
+    W = guide.shape[2]
+    g_val = guide[b, y, x]
+    one = type(g_val)(1.0)
+    y0, y1, ty = axis_tap(y, H, GH, one)
+    x0, x1, tx = axis_tap(x, W, GW, one)
+    y0 = y0 * GW
+    y1 = y1 * GW
+    z0, z1, wz0, wz1, dw0, dw1 = depth_taps(g_val, GD, llt)
+    K = kin + has_offset
+    for co in range(out.shape[1]):
+        first = (co / kout) * kin
+        acc = type(g_val)(0.0)
+        for i in range(kin):
+            a = blend8(grid, b, co * K + i, z0, z1, y0, y1, x0, x1, wz0, wz1, ty, tx)
+            acc += a * inp[b, first + i, y, x]
+        if has_offset != 0:
+            acc += blend8(grid, b, co * K + kin, z0, z1, y0, y1, x0, x1, wz0, wz1, ty, tx)
+        out[b, co, y, x] = acc
+
+
+@wp.kernel
+def backward_pixels_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dtype=Any, ndim=3),
+                           inp: wp.array(dtype=Any, ndim=4), gout: wp.array(dtype=Any, ndim=4),
+                           grad_input: wp.array(dtype=Any, ndim=4),
+                           grad_guide: wp.array(dtype=Any, ndim=3), kin: int, kout: int,
+                           has_offset: int, llt: int, need_input: int, need_guide: int,
+                           GH: int, GW: int):
+    b, y, x = wp.tid()
+    GD = grid.shape[2]
+    H = guide.shape[1]
+    W = guide.shape[2]
+    g_val = guide[b, y, x]
+    one = type(g_val)(1.0)
+    y0, y1, ty = axis_tap(y, H, GH, one)
+    x0, x1, tx = axis_tap(x, W, GW, one)
+    y0 = y0 * GW
+    y1 = y1 * GW
+    z0, z1, wz0, wz1, dw0, dw1 = depth_taps(g_val, GD, llt)
+    K = kin + has_offset
+    groups = inp.shape[1] / kin
+    gg = type(g_val)(0.0)
+    for g in range(groups):
+        for i in range(K):
+            v = type(g_val)(1.0)  # the offset "input"
+            if i < kin:
+                v = inp[b, g * kin + i, y, x]
+            acc = type(g_val)(0.0)
+            for o in range(kout):
+                co = g * kout + o
+                go = gout[b, co, y, x]
+                c = co * K + i
+                if need_input != 0 and i < kin:
+                    acc += blend8(grid, b, c, z0, z1, y0, y1, x0, x1, wz0, wz1, ty, tx) * go
+                if need_guide != 0:
+                    gg += blend8(grid, b, c, z0, z1, y0, y1, x0, x1, dw0, dw1, ty, tx) * go * v
+            if need_input != 0 and i < kin:
+                grad_input[b, g * kin + i, y, x] = acc
+    if need_guide != 0:
+        grad_guide[b, y, x] = gg
+
+
+@wp.func
+def pixel_range(cell: int, size: int, cells: int):
+    """Pixels [lo, hi] whose taps may touch `cell` (a conservative bound, as in geometry.h)."""
+    scale = float(size) / float(cells)
+    lo = int(wp.floor((float(cell) - 0.5) * scale - 0.5)) - 1
+    hi = int(wp.ceil((float(cell) + 1.5) * scale - 0.5)) + 1
+    if cell == 0:
+        lo = 0
+    if cell == cells - 1:
+        hi = size - 1
+    return wp.max(lo, 0), wp.min(hi, size - 1)
+
+
+@wp.func
+def cell_weight(i0: int, i1: int, t: Any, cell: int):
+    """Weight of `cell` among a pixel's two taps on one axis (both may clamp onto it)."""
+    w = t - t
+    if i0 == cell:
+        w += type(t)(1.0) - t
+    if i1 == cell:
+        w += t
+    return w
+
+
+@wp.kernel
+def backward_grid_kernel(guide: wp.array(dtype=Any, ndim=3), inp: wp.array(dtype=Any, ndim=4),
+                         gout: wp.array(dtype=Any, ndim=4), grad_grid: wp.array(dtype=Any, ndim=4),
+                         GH: int, GW: int, kin: int, kout: int, has_offset: int, llt: int):
+    b, c, cell = wp.tid()
+    GD = grad_grid.shape[2]
+    H = guide.shape[1]
+    W = guide.shape[2]
+    gy = cell / GW
+    gx = cell - gy * GW
+    K = kin + has_offset
+    co = c / K
+    i = c - co * K
+    ci = (co / kout) * kin + i
+    ylo, yhi = pixel_range(gy, H, GH)
+    xlo, xhi = pixel_range(gx, W, GW)
+    for y in range(ylo, yhi + 1):
+        g0 = guide[b, y, 0]
+        one = type(g0)(1.0)
+        y0, y1, ty = axis_tap(y, H, GH, one)
+        wy = cell_weight(y0, y1, ty, gy)
+        if wy != type(g0)(0.0):
+            for x in range(xlo, xhi + 1):
+                x0, x1, tx = axis_tap(x, W, GW, one)
+                wxy = wy * cell_weight(x0, x1, tx, gx)
+                if wxy != type(g0)(0.0):
+                    z0, z1, wz0, wz1, dw0, dw1 = depth_taps(guide[b, y, x], GD, llt)
+                    d = gout[b, co, y, x]
+                    if i < kin:
+                        d = d * inp[b, ci, y, x]
+                    grad_grid[b, c, z0, cell] = grad_grid[b, c, z0, cell] + wxy * wz0 * d
+                    grad_grid[b, c, z1, cell] = grad_grid[b, c, z1, cell] + wxy * wz1 * d
+
+
+def _check_size(*tensors):
+    for t in tensors:
+        if t.numel() > _INT32_MAX:
+            raise ValueError(
+                f"bilateral_slice: the warp backend indexes with 32-bit integers; a tensor of "
+                f"shape {tuple(t.shape)} is too large for it (use backend='native')"
+            )
+
+
+def _wp(t):
+    return wp.from_torch(t.detach().contiguous(), requires_grad=False)
+
+
+def _wp_grid(t):
+    """Warp arrays have at most 4 dimensions: the grid travels as (B, Cg, GD, GH*GW)."""
+    return _wp(t.detach().contiguous().flatten(3))
+
+
+def _stream_scope(device):
+    """Runs Warp on torch's current CUDA stream, so that ordering with torch holds."""
+    if device.type == "cuda":
+        return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(device)))
+    return _NullScope()
+
+
+class _NullScope:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _wp_device(device):
+    return f"cuda:{device.index if device.index is not None else torch.cuda.current_device()}" \
+        if device.type == "cuda" else "cpu"
+
+
+def forward(grid, guide, inp, groups, has_offset, mode):
+    _init()
+    _check_size(grid, guide, inp)
+    B, Cin, H, W = inp.shape
+    kin = Cin // groups
+    kout = grid.shape[1] // (groups * (kin + int(has_offset)))
+    out = inp.new_empty(B, groups * kout, H, W)
+    if B == 0:
+        return out
+    with _stream_scope(inp.device):
+        wp.launch(forward_kernel, dim=(B, H, W), device=_wp_device(inp.device),
+                  inputs=[_wp_grid(grid), _wp(guide), _wp(inp), _wp(out), grid.shape[3], grid.shape[4], kin, kout,
+                          int(has_offset), int(mode == "llt")])
+    return out
+
+
+def backward(gout, grid, guide, inp, groups, has_offset, mode, output_mask):
+    _init()
+    _check_size(grid, guide, inp, gout)
+    B, Cin, H, W = inp.shape
+    kin = Cin // groups
+    kout = grid.shape[1] // (groups * (kin + int(has_offset)))
+    need_grid, need_guide, need_input = output_mask
+    grad_grid = torch.zeros_like(grid, memory_format=torch.contiguous_format) if need_grid \
+        else grid.new_empty(0)
+    grad_guide = torch.empty_like(guide, memory_format=torch.contiguous_format) if need_guide \
+        else guide.new_empty(0)
+    grad_input = torch.empty_like(inp, memory_format=torch.contiguous_format) if need_input \
+        else inp.new_empty(0)
+    if B == 0:
+        return grad_grid, grad_guide, grad_input
+    device = _wp_device(inp.device)
+    g, gd, x, go = _wp_grid(grid), _wp(guide), _wp(inp), _wp(gout.to(inp.dtype))
+    GH, GW = grid.shape[3], grid.shape[4]
+    llt = int(mode == "llt")
+    with _stream_scope(inp.device):
+        if need_guide or need_input:
+            # Unused outputs still need arrays of the right rank: pass the inputs.
+            wp.launch(backward_pixels_kernel, dim=(B, H, W), device=device,
+                      inputs=[g, gd, x, go,
+                              _wp(grad_input) if need_input else x,
+                              _wp(grad_guide) if need_guide else gd,
+                              kin, kout, int(has_offset), llt, int(need_input), int(need_guide),
+                              GH, GW])
+        if need_grid:
+            wp.launch(backward_grid_kernel, dim=(B, grid.shape[1], GH * GW), device=device,
+                      inputs=[gd, x, go, _wp_grid(grad_grid), GH, GW, kin, kout,
+                              int(has_offset), llt])
+    return grad_grid, grad_guide, grad_input

@@ -1,0 +1,81 @@
+"""Python-side registration of bilateral_slice's operators: fake (meta) kernels and
+autograd for the compiled ops (schemas in csrc/bilateral_slice/ops.cpp), and the Warp
+backend's ops, defined here as torch.library custom ops with the same schema.
+
+Every op computes the contract of docs/semantics.md. Backward ops return an empty
+tensor for a gradient that output_mask does not ask for.
+"""
+
+import torch
+
+from . import _extension
+
+LIB = "bilateral_slice"
+
+
+def _fake_forward(grid, guide, input, groups, has_offset, mode):
+    kin = input.shape[1] // groups
+    cout = grid.shape[1] // (kin + int(has_offset))
+    return input.new_empty(input.shape[0], cout, input.shape[2], input.shape[3])
+
+
+def _fake_backward(grad_output, grid, guide, input, groups, has_offset, mode, output_mask):
+    return tuple(
+        t.new_empty(t.shape) if need else t.new_empty(0)
+        for t, need in zip((grid, guide, input), output_mask)
+    )
+
+
+def _setup_context(ctx, inputs, output):
+    grid, guide, input, groups, has_offset, mode = inputs
+    ctx.save_for_backward(grid, guide, input)
+    ctx.config = (groups, has_offset, mode)
+
+
+def _make_autograd(backward_op):
+    def backward(ctx, grad_output):
+        grid, guide, input = ctx.saved_tensors
+        mask = list(ctx.needs_input_grad[:3])
+        grads = backward_op(grad_output.contiguous(), grid, guide, input, *ctx.config, mask)
+        return tuple(g if need else None for g, need in zip(grads, mask)) + (None, None, None)
+
+    return backward
+
+
+def _register(forward_op, backward_op):
+    torch.library.register_fake(forward_op)(_fake_forward)
+    torch.library.register_fake(backward_op)(_fake_backward)
+    torch.library.register_autograd(forward_op, _make_autograd(backward_op),
+                                    setup_context=_setup_context)
+    # Under autocast the three tensors may arrive in different dtypes: run in float32.
+    torch.library.register_autocast(forward_op, "cuda", torch.float32)
+
+
+native_forward = native_backward = None
+if _extension.C is not None:
+    native_forward = torch.ops.bilateral_slice.forward.default
+    native_backward = torch.ops.bilateral_slice.backward.default
+    _register(native_forward, native_backward)
+
+
+# --- Warp backend: Python custom ops whose kernels are Warp kernels (_warp_kernels.py).
+
+@torch.library.custom_op(f"{LIB}::warp_forward", mutates_args=())
+def warp_forward(grid: torch.Tensor, guide: torch.Tensor, input: torch.Tensor, groups: int,
+                 has_offset: bool, mode: str) -> torch.Tensor:
+    from . import _warp_kernels
+
+    return _warp_kernels.forward(grid, guide, input, groups, has_offset, mode)
+
+
+@torch.library.custom_op(f"{LIB}::warp_backward", mutates_args=())
+def warp_backward(grad_output: torch.Tensor, grid: torch.Tensor, guide: torch.Tensor,
+                  input: torch.Tensor, groups: int, has_offset: bool, mode: str,
+                  output_mask: list[bool]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    from . import _warp_kernels
+
+    return _warp_kernels.backward(grad_output, grid, guide, input, groups, has_offset, mode,
+                                  output_mask)
+
+
+_register(warp_forward, warp_backward)

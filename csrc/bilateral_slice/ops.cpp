@@ -1,0 +1,39 @@
+// The operator schemas of bilateral_slice (one home for them) and the Python module
+// that carries the build's facts. Implementations: cpu/ and cuda/.
+#include <Python.h>
+#include <torch/library.h>
+
+#ifndef BILATERAL_SLICE_TORCH_VERSION
+#define BILATERAL_SLICE_TORCH_VERSION "unknown"
+#endif
+
+TORCH_LIBRARY(bilateral_slice, m) {
+  m.def(
+      "forward(Tensor grid, Tensor guide, Tensor input, int groups, bool has_offset, "
+      "str mode) -> Tensor");
+  m.def(
+      "backward(Tensor grad_output, Tensor grid, Tensor guide, Tensor input, int groups, "
+      "bool has_offset, str mode, bool[3] output_mask) -> (Tensor, Tensor, Tensor)");
+}
+
+namespace {
+
+PyModuleDef module_def = {PyModuleDef_HEAD_INIT, "_C",
+                          "Compiled kernels of bilateral_slice; operators live under "
+                          "torch.ops.bilateral_slice.",
+                          -1, nullptr};
+
+}  // namespace
+
+// Importing bilateral_slice._C loads the library, which registers the operators.
+PyMODINIT_FUNC PyInit__C(void) {
+  PyObject* module = PyModule_Create(&module_def);
+  if (module == nullptr) return nullptr;
+  PyModule_AddStringConstant(module, "torch_version", BILATERAL_SLICE_TORCH_VERSION);
+#ifdef BILATERAL_SLICE_WITH_CUDA
+  PyModule_AddIntConstant(module, "with_cuda", 1);
+#else
+  PyModule_AddIntConstant(module, "with_cuda", 0);
+#endif
+  return module;
+}
