@@ -21,10 +21,10 @@ class BackendUnavailableError(RuntimeError):
 
 
 def _warp_cuda_ok():
-    import warp as wp
+    from . import _warp_kernels  # configures warp (quiet) and initialises it once
 
-    wp.init()
-    return wp.is_cuda_available()
+    _warp_kernels._init()
+    return _warp_kernels.wp.is_cuda_available()
 
 
 def unavailable_reason(backend, device, dtype=None):

@@ -45,5 +45,13 @@ def nvcc_flags(archs=None):
     return base + [f"-gencode=arch=compute_{a},code=sm_{a}" for a in archs if a]
 
 
-if __name__ == "__main__":  # used by .ci: print the kernel check flags
-    print(" ".join(NVCC_CHECK_FLAGS))
+if __name__ == "__main__":  # used by .ci/compile_cuda_kernels.sh
+    import sys
+
+    what = sys.argv[1] if len(sys.argv) > 1 else ""
+    if what == "--nvcc-check-flags":
+        print(" ".join(NVCC_CHECK_FLAGS))
+    elif what == "--cuda-kernel-sources":
+        print(" ".join(CUDA_KERNEL_SOURCES))
+    else:
+        sys.exit("usage: _build_config.py --nvcc-check-flags | --cuda-kernel-sources")

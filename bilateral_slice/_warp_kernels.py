@@ -94,6 +94,21 @@ def blend8(grid: wp.array(dtype=Any, ndim=4), b: int, c: int, z0: int, z1: int, 
     return wz0 * ((one - ty) * row00 + ty * row01) + wz1 * ((one - ty) * row10 + ty * row11)
 
 
+@wp.func
+def blend8x2(grid: wp.array(dtype=Any, ndim=4), b: int, c: int, z0: int, z1: int, y0: int,
+             y1: int, x0: int, x1: int, wz0: Any, wz1: Any, dw0: Any, dw1: Any, ty: Any,
+             tx: Any):
+    """blend8 with the depth weights and with their derivatives, from one set of loads."""
+    one = type(ty)(1.0)
+    row00 = (one - tx) * grid[b, c, z0, y0 + x0] + tx * grid[b, c, z0, y0 + x1]
+    row01 = (one - tx) * grid[b, c, z0, y1 + x0] + tx * grid[b, c, z0, y1 + x1]
+    row10 = (one - tx) * grid[b, c, z1, y0 + x0] + tx * grid[b, c, z1, y0 + x1]
+    row11 = (one - tx) * grid[b, c, z1, y1 + x0] + tx * grid[b, c, z1, y1 + x1]
+    lo = (one - ty) * row00 + ty * row01
+    hi = (one - ty) * row10 + ty * row11
+    return wz0 * lo + wz1 * hi, dw0 * lo + dw1 * hi
+
+
 @wp.kernel
 def forward_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dtype=Any, ndim=3),
                    inp: wp.array(dtype=Any, ndim=4), out: wp.array(dtype=Any, ndim=4),
@@ -152,10 +167,10 @@ def backward_pixels_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dt
                 co = g * kout + o
                 go = gout[b, co, y, x]
                 c = co * K + i
+                a, da = blend8x2(grid, b, c, z0, z1, y0, y1, x0, x1, wz0, wz1, dw0, dw1, ty, tx)
                 if need_input != 0 and i < kin:
-                    acc += blend8(grid, b, c, z0, z1, y0, y1, x0, x1, wz0, wz1, ty, tx) * go
-                if need_guide != 0:
-                    gg += blend8(grid, b, c, z0, z1, y0, y1, x0, x1, dw0, dw1, ty, tx) * go * v
+                    acc += a * go
+                gg += da * go * v
             if need_input != 0 and i < kin:
                 grad_input[b, g * kin + i, y, x] = acc
     if need_guide != 0:

@@ -29,13 +29,11 @@ def bilateral_slice_apply(grid, guide, input, groups=1, has_offset=False, mode="
         (B, Cout, H, W) with Cout = Cg / (Cin/groups + has_offset).
     """
     guide = normalize_guide(guide)
-    shape = check_args(grid, guide, input, groups, has_offset, mode)
+    check_args(grid, guide, input, groups, has_offset, mode)
     dtype = input.dtype
     if torch.is_autocast_enabled(input.device.type) and input.device.type == "cuda":
         dtype = None  # registered autocast casts to float32 before the kernel sees it
     name = resolve_backend(backend, input.device, dtype)
     if name == "reference":
         return bilateral_slice_apply_reference(grid, guide, input, groups, has_offset, mode)
-    if shape.B == 0:
-        return input.new_empty(0, shape.Cout, shape.H, shape.W)
     return _OPS[name]()(grid, guide, input, groups, has_offset, mode)

@@ -45,6 +45,4 @@ def apply_coefficients(coef, input, shape: SliceShape, has_offset):
 def bilateral_slice_apply_reference(grid, guide, input, groups=1, has_offset=False, mode="hdrnet"):
     guide = normalize_guide(guide)
     shape = check_args(grid, guide, input, groups, has_offset, mode)
-    if shape.B == 0:
-        return input.new_empty(0, shape.Cout, shape.H, shape.W)
     return apply_coefficients(slice_coefficients(grid, guide, mode), input, shape, has_offset)

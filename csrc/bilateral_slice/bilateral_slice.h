@@ -64,6 +64,12 @@ inline SliceShape make_shape(const at::Tensor& grid, const at::Tensor& guide,
   return s;
 }
 
+// The kernels read the grid channel-last, (B, GD, GH, GW, Cg): a tap's channels are
+// then one contiguous vector. A copy of the grid's size, small beside the images.
+inline at::Tensor channel_last_grid(const at::Tensor& grid) {
+  return grid.permute({0, 2, 3, 4, 1}).contiguous();
+}
+
 // Backward outputs follow output_mask = (grid, guide, input); a gradient that is not
 // asked for comes back as an empty tensor (the op schema cannot return None).
 using Grads = std::tuple<at::Tensor, at::Tensor, at::Tensor>;

@@ -70,10 +70,6 @@ BS_DEFINE_BLEND(double)
 BS_DEFINE_AXPY(float)
 BS_DEFINE_AXPY(double)
 
-at::Tensor channel_last_grid(const at::Tensor& grid) {
-  return grid.permute({0, 2, 3, 4, 1}).contiguous();
-}
-
 // Pixels are processed in row segments of kTile. A segment's channel rows are copied
 // into small plane-major tiles [channel][pixel], so that the per-pixel products of
 // apply and backward vectorise over the pixels of the segment; only the blend of the
@@ -429,10 +425,10 @@ Grads backward_cpu(const at::Tensor& grad_output, const at::Tensor& grid, const 
                   grad_output.size(3) == s.W,
               "bilateral_slice: grad_output must be (", s.B, ", ", s.Cout, ", ", s.H, ", ", s.W,
               "), got ", grad_output.sizes());
-  const auto empty = input.new_empty({0});
-  auto grad_grid = output_mask[0] ? at::empty_like(grid, at::MemoryFormat::Contiguous) : empty;
-  auto grad_guide = output_mask[1] ? at::empty_like(guide, at::MemoryFormat::Contiguous) : empty;
-  auto grad_input = output_mask[2] ? at::empty_like(input, at::MemoryFormat::Contiguous) : empty;
+  // Separate empty tensors for unrequested gradients: outputs must not alias.
+  auto grad_grid = at::empty(output_mask[0] ? grid.sizes() : at::IntArrayRef{0}, input.options());
+  auto grad_guide = at::empty(output_mask[1] ? guide.sizes() : at::IntArrayRef{0}, input.options());
+  auto grad_input = at::empty(output_mask[2] ? input.sizes() : at::IntArrayRef{0}, input.options());
   if (s.B == 0) return {grad_grid, grad_guide, grad_input};
   const auto guide_c = guide.contiguous(), input_c = input.contiguous();
   const auto gout_c = grad_output.to(input.scalar_type()).contiguous();

@@ -1,0 +1,112 @@
+// Torch-facing launcher of the CUDA kernels (bilateral_slice_kernels.cu): checks,
+// device guard, current stream, dtype dispatch, workspace. Registers the CUDA
+// implementations of the operators declared in ops.cpp.
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#include <cuda_bf16.h>
+#include <cuda_fp16.h>
+#include <torch/library.h>
+
+#include "../bilateral_slice.h"
+#include "bilateral_slice_kernels.cuh"
+
+namespace bilateral_slice {
+namespace {
+
+// torch's scalar types -> the kernels' (layout-compatible) CUDA types.
+template <typename T>
+struct KernelType {
+  using type = T;
+};
+template <>
+struct KernelType<c10::Half> {
+  using type = __half;
+};
+template <>
+struct KernelType<c10::BFloat16> {
+  using type = __nv_bfloat16;
+};
+
+template <typename scalar_t>
+const typename KernelType<scalar_t>::type* ptr(const at::Tensor& t) {
+  return reinterpret_cast<const typename KernelType<scalar_t>::type*>(t.const_data_ptr<scalar_t>());
+}
+template <typename scalar_t>
+typename KernelType<scalar_t>::type* mutable_ptr(at::Tensor& t) {
+  return t.numel() ? reinterpret_cast<typename KernelType<scalar_t>::type*>(t.mutable_data_ptr<scalar_t>())
+                   : nullptr;
+}
+
+at::Tensor forward_cuda(const at::Tensor& grid, const at::Tensor& guide, const at::Tensor& input,
+                        int64_t groups, bool has_offset, const std::string& mode) {
+  const SliceShape s = make_shape(grid, guide, input, groups, has_offset, mode);
+  const c10::cuda::CUDAGuard guard(input.device());
+  auto out = at::empty({s.B, s.Cout, s.H, s.W}, input.options());
+  if (s.B == 0) return out;
+  const auto grid_cl = channel_last_grid(grid);
+  const auto guide_c = guide.contiguous(), input_c = input.contiguous();
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(),
+                                  "bilateral_slice_forward_cuda", [&] {
+    C10_CUDA_CHECK(cuda::forward(s, ptr<scalar_t>(grid_cl), ptr<scalar_t>(guide_c),
+                                 ptr<scalar_t>(input_c), mutable_ptr<scalar_t>(out), stream));
+  });
+  return out;
+}
+
+Grads backward_cuda(const at::Tensor& grad_output, const at::Tensor& grid, const at::Tensor& guide,
+                    const at::Tensor& input, int64_t groups, bool has_offset,
+                    const std::string& mode, std::array<bool, 3> output_mask) {
+  const SliceShape s = make_shape(grid, guide, input, groups, has_offset, mode);
+  TORCH_CHECK(grad_output.dim() == 4 && grad_output.size(0) == s.B &&
+                  grad_output.size(1) == s.Cout && grad_output.size(2) == s.H &&
+                  grad_output.size(3) == s.W,
+              "bilateral_slice: grad_output must be (", s.B, ", ", s.Cout, ", ", s.H, ", ", s.W,
+              "), got ", grad_output.sizes());
+  TORCH_CHECK(grad_output.device() == input.device(),
+              "bilateral_slice: grad_output must be on the inputs' device");
+  const c10::cuda::CUDAGuard guard(input.device());
+  auto grad_grid = at::empty(output_mask[0] ? grid.sizes() : at::IntArrayRef{0}, input.options());
+  auto grad_guide = at::empty(output_mask[1] ? guide.sizes() : at::IntArrayRef{0}, input.options());
+  auto grad_input = at::empty(output_mask[2] ? input.sizes() : at::IntArrayRef{0}, input.options());
+  if (s.B == 0) return {grad_grid, grad_guide, grad_input};
+  const auto guide_c = guide.contiguous(), input_c = input.contiguous();
+  const auto gout_c = grad_output.to(input.scalar_type()).contiguous();
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  int sm_count = 0;
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sm_count, cudaDevAttrMultiProcessorCount,
+                                        input.device().index()));
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(),
+                                  "bilateral_slice_backward_cuda", [&] {
+    if (output_mask[1] || output_mask[2]) {
+      const auto grid_cl = channel_last_grid(grid);
+      C10_CUDA_CHECK(cuda::backward_pixels(
+          s, ptr<scalar_t>(grid_cl), ptr<scalar_t>(guide_c), ptr<scalar_t>(input_c),
+          ptr<scalar_t>(gout_c), mutable_ptr<scalar_t>(grad_input),
+          mutable_ptr<scalar_t>(grad_guide), stream));
+    }
+    if (output_mask[0]) {
+      using kernel_t = typename KernelType<scalar_t>::type;
+      using acc_t = std::conditional_t<std::is_same_v<scalar_t, double>, double, float>;
+      const auto plan = cuda::plan_backward_grid(s, std::is_same_v<kernel_t, acc_t>, sm_count);
+      const auto acc_dtype = std::is_same_v<acc_t, double> ? at::kDouble : at::kFloat;
+      auto workspace = at::empty({plan.workspace_elements}, input.options().dtype(acc_dtype));
+      const cudaError_t err = cuda::backward_grid<kernel_t, acc_t>(
+          s, plan, ptr<scalar_t>(guide_c), ptr<scalar_t>(input_c), ptr<scalar_t>(gout_c),
+          mutable_ptr<scalar_t>(grad_grid),
+          plan.workspace_elements ? workspace.mutable_data_ptr<acc_t>() : nullptr, stream);
+      C10_CUDA_CHECK(err);
+    }
+  });
+  return {grad_grid, grad_guide, grad_input};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(bilateral_slice, CUDA, m) {
+  m.impl("forward", &forward_cuda);
+  m.impl("backward", &backward_cuda);
+}
+
+}  // namespace bilateral_slice
