@@ -42,6 +42,7 @@ if [ $run_tests = 1 ]; then
   echo "tests: rc=$? in $(( $(date +%s) - start )) s"; tail -15 "$OUT/tests.log"
 fi
 if [ $run_bench = 1 ]; then
+  timeout 60 python3 -m bench.kernels llt-camera native 2>&1 | tail -16
   start=$(date +%s)
   timeout 420 python3 -m bench op --device cuda $bench_args --out "$OUT" > "$OUT/bench.log" 2>&1
   echo "bench: rc=$? in $(( $(date +%s) - start )) s"; tail -30 "$OUT/bench.log"

@@ -16,15 +16,12 @@ NATIVE_CUDA_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat1
 WARP_DTYPES = (torch.float32, torch.float64)
 
 
+# Probed once at import: the probes must not run inside torch.compile's tracing.
+WARP_INSTALLED = importlib.util.find_spec("warp") is not None
+
+
 class BackendUnavailableError(RuntimeError):
     """The requested backend cannot run here; the message says why and how to get it."""
-
-
-def _warp_cuda_ok():
-    from . import _warp_kernels  # configures warp (quiet) and initialises it once
-
-    _warp_kernels._init()
-    return _warp_kernels.wp.is_cuda_available()
 
 
 def unavailable_reason(backend, device, dtype=None):
@@ -48,12 +45,12 @@ def unavailable_reason(backend, device, dtype=None):
             return f"the native {device.type} kernel supports {[str(d) for d in dtypes]}, not {dtype}"
         return None
     # warp
-    if importlib.util.find_spec("warp") is None:
+    if not WARP_INSTALLED:
         return "warp-lang is not installed: pip install warp-lang (or the [warp] extra)"
     if dtype is not None and dtype not in WARP_DTYPES:
         return f"the warp kernels support {[str(d) for d in WARP_DTYPES]}, not {dtype}"
-    if device.type == "cuda" and not _warp_cuda_ok():
-        return "warp-lang sees no CUDA device (driver or warp build without CUDA)"
+    if device.type == "cuda" and not torch.cuda.is_available():
+        return "torch sees no CUDA device"
     return None
 
 

@@ -21,11 +21,16 @@ _INT32_MAX = 2**31 - 1
 _initialized = False
 
 
-def _init():
+def _init(device=None):
     global _initialized
     if not _initialized:
         wp.init()
         _initialized = True
+    if device is not None and device.type == "cuda" and not wp.is_cuda_available():
+        raise RuntimeError(
+            "bilateral_slice: warp-lang sees no CUDA device (a CPU-only warp build, or no "
+            "driver it can load); use backend='native' or 'reference' on CUDA tensors"
+        )
 
 
 @wp.func
@@ -274,7 +279,7 @@ def _wp_device(device):
 
 
 def forward(grid, guide, inp, groups, has_offset, mode):
-    _init()
+    _init(inp.device)
     _check_size(grid, guide, inp)
     B, Cin, H, W = inp.shape
     kin = Cin // groups
@@ -290,7 +295,7 @@ def forward(grid, guide, inp, groups, has_offset, mode):
 
 
 def backward(gout, grid, guide, inp, groups, has_offset, mode, output_mask):
-    _init()
+    _init(inp.device)
     _check_size(grid, guide, inp, gout)
     B, Cin, H, W = inp.shape
     kin = Cin // groups

@@ -29,11 +29,13 @@ def bilateral_slice_apply(grid, guide, input, groups=1, has_offset=False, mode="
         (B, Cout, H, W) with Cout = Cg / (Cin/groups + has_offset).
     """
     guide = normalize_guide(guide)
+    if isinstance(input, torch.Tensor) and torch.is_autocast_enabled(input.device.type):
+        # Under autocast the three may arrive in different dtypes: run in float32, as
+        # the ops' registered autocast rule does for direct calls.
+        grid, guide, input = (t.float() if isinstance(t, torch.Tensor) and t.is_floating_point()
+                              else t for t in (grid, guide, input))
     check_args(grid, guide, input, groups, has_offset, mode)
-    dtype = input.dtype
-    if torch.is_autocast_enabled(input.device.type) and input.device.type == "cuda":
-        dtype = None  # registered autocast casts to float32 before the kernel sees it
-    name = resolve_backend(backend, input.device, dtype)
+    name = resolve_backend(backend, input.device, input.dtype)
     if name == "reference":
         return bilateral_slice_apply_reference(grid, guide, input, groups, has_offset, mode)
     return _OPS[name]()(grid, guide, input, groups, has_offset, mode)

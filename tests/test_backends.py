@@ -39,7 +39,7 @@ def test_native_without_cuda_build_says_why():
 
 
 def test_missing_warp_says_how_to_install(monkeypatch):
-    monkeypatch.setattr(_backends.importlib.util, "find_spec", lambda name: None)
+    monkeypatch.setattr(_backends, "WARP_INSTALLED", False)
     reason = _backends.unavailable_reason("warp", "cpu")
     assert "pip install warp-lang" in reason
     with pytest.raises(BackendUnavailableError, match="pip install warp-lang"):

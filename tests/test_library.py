@@ -68,11 +68,13 @@ def test_compile_fullgraph(backend, device):
     torch.testing.assert_close(g_compiled, g_eager)
 
 
-@pytest.mark.parametrize("backend, device", [p for p in NATIVE if p.values[1] == "cuda"])
+@pytest.mark.parametrize("backend, device", NATIVE + WARP)
 def test_autocast_mixed_dtypes(backend, device):
-    grid = torch.randn(1, 12, 4, 4, 4, device=device, dtype=torch.float16)
+    # As a model under autocast hands them over: the grid from a conv, in low precision.
+    low = torch.float16 if device == "cuda" else torch.bfloat16
+    grid = torch.randn(1, 12, 4, 4, 4, device=device, dtype=low)
     guide = torch.rand(1, 16, 16, device=device)
     inp = torch.randn(1, 3, 16, 16, device=device)
-    with torch.autocast("cuda", dtype=torch.float16):
+    with torch.autocast(device, dtype=low):
         out = BilateralSliceApply(has_offset=True, backend=backend)(grid, guide, inp)
     assert out.dtype == torch.float32 and torch.isfinite(out).all()

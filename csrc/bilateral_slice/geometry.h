@@ -118,4 +118,20 @@ BS_HOST_DEVICE void pixel_range_of_cell(int64_t cell, int64_t size, int64_t cell
   *hi = b > size - 1 ? size - 1 : b;
 }
 
+// First pixel whose lower tap on this axis is at least `cell` (size when none is):
+// the lower tap is nondecreasing in the pixel index, so the pixels whose lower tap is
+// exactly `cell` are [first_pixel_from_cell(cell), first_pixel_from_cell(cell + 1)).
+// A is the precision the caller computes taps in, so that both agree at the borders.
+template <typename A>
+BS_HOST_DEVICE int64_t first_pixel_from_cell(int64_t cell, int64_t size, int64_t cells) {
+  if (cell <= 0) return 0;
+  if (cell >= cells) return size;
+  // Estimate from u = (x + 0.5) * cells / size - 0.5 >= cell, then settle exactly.
+  int64_t x = static_cast<int64_t>(floor((double(cell) + 0.5) * double(size) / double(cells) - 0.5));
+  x = x < 0 ? 0 : (x > size ? size : x);
+  while (x > 0 && spatial_taps<A>(x - 1, size, cells).i0 >= cell) --x;
+  while (x < size && spatial_taps<A>(x, size, cells).i0 < cell) ++x;
+  return x;
+}
+
 }  // namespace bilateral_slice

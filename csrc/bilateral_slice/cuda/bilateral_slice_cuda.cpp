@@ -74,9 +74,6 @@ Grads backward_cuda(const at::Tensor& grad_output, const at::Tensor& grid, const
   const auto guide_c = guide.contiguous(), input_c = input.contiguous();
   const auto gout_c = grad_output.to(input.scalar_type()).contiguous();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
-  int sm_count = 0;
-  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sm_count, cudaDevAttrMultiProcessorCount,
-                                        input.device().index()));
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(),
                                   "bilateral_slice_backward_cuda", [&] {
     if (output_mask[1] || output_mask[2]) {
@@ -89,13 +86,13 @@ Grads backward_cuda(const at::Tensor& grad_output, const at::Tensor& grid, const
     if (output_mask[0]) {
       using kernel_t = typename KernelType<scalar_t>::type;
       using acc_t = std::conditional_t<std::is_same_v<scalar_t, double>, double, float>;
-      const auto plan = cuda::plan_backward_grid(s, std::is_same_v<kernel_t, acc_t>, sm_count);
+      const int64_t n_work = cuda::backward_grid_workspace(s, std::is_same_v<kernel_t, acc_t>);
       const auto acc_dtype = std::is_same_v<acc_t, double> ? at::kDouble : at::kFloat;
-      auto workspace = at::empty({plan.workspace_elements}, input.options().dtype(acc_dtype));
+      auto workspace = at::empty({n_work}, input.options().dtype(acc_dtype));
       const cudaError_t err = cuda::backward_grid<kernel_t, acc_t>(
-          s, plan, ptr<scalar_t>(guide_c), ptr<scalar_t>(input_c), ptr<scalar_t>(gout_c),
-          mutable_ptr<scalar_t>(grad_grid),
-          plan.workspace_elements ? workspace.mutable_data_ptr<acc_t>() : nullptr, stream);
+          s, ptr<scalar_t>(guide_c), ptr<scalar_t>(input_c), ptr<scalar_t>(gout_c),
+          mutable_ptr<scalar_t>(grad_grid), n_work ? workspace.mutable_data_ptr<acc_t>() : nullptr,
+          stream);
       C10_CUDA_CHECK(err);
     }
   });

@@ -2,15 +2,18 @@
 // gradients) and the grid gradient as a gather. Torch-free (raw pointers, templates)
 // so that they compile with plain nvcc; bilateral_slice_cuda.cpp launches them.
 //
-// Forward and backward_pixels: one thread per pixel. The eight grid taps of a pixel
-// are eight channel vectors of the channel-last grid copy, read with 16-byte loads
-// where the type and channel count allow (VEC = 4 floats); the coefficients live in
-// registers only. Adjacent threads are adjacent pixels, so input/output accesses
-// coalesce and the grid taps of a warp fall on a few cells (L1 hits).
+// Forward and backward_pixels: one thread per pixel, blocks of 32x8 pixels (a warp is
+// 32 consecutive pixels of a row: coalesced; a block's grid taps fall on a few cells:
+// L1 hits). The eight taps of a pixel are eight channel vectors of the channel-last
+// grid copy, read with 16-byte loads where type and channel count allow (VEC = 4
+// floats); coefficients live in registers only. No integer division in the loops.
 //
-// Grid gradient: one block per (cell, channel chunk, footprint split); its threads own
-// (channel, depth bin) accumulators and loop in a fixed order over the pixels whose taps
-// touch the cell, staged in shared memory. No atomics: the same bits every run.
+// Grid gradient: one block per cell (gy, gx) takes the pixels whose lower taps are
+// (gy, gx), so each pixel is visited once, and sums their contributions to the 2x2
+// cells (gy..gy+1, gx..gx+1) in shared memory, each thread owning its channels'
+// accumulators (no atomics). Cells are then added into the gradient in four launches,
+// one per parity class of (gy, gx): blocks of one launch touch disjoint cells, and every
+// cell receives its four contributions in the same order. The same bits every run.
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
 
@@ -23,6 +26,7 @@ namespace cuda {
 namespace {
 
 constexpr int kThreads = 256;
+constexpr int kTileX = 32, kTileY = 8;  // pixels of a forward/backward_pixels block
 
 template <typename T>
 struct AccType {
@@ -104,21 +108,26 @@ __device__ __forceinline__ PixelTaps<A> pixel_taps(const SliceShape& s, int64_t 
   return p;
 }
 
+dim3 pixel_blocks(const SliceShape& s) {
+  return dim3(static_cast<unsigned int>((s.W + kTileX - 1) / kTileX),
+              static_cast<unsigned int>((s.H + kTileY - 1) / kTileY), static_cast<unsigned int>(s.B));
+}
+
 template <typename T, typename A, int VEC>
 __global__ void __launch_bounds__(kThreads)
     forward_kernel(const SliceShape s, const T* __restrict__ grid_cl, const T* __restrict__ guide,
                    const T* __restrict__ input, T* __restrict__ out) {
-  const int64_t HW = s.H * s.W;
-  const int64_t idx = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
-  if (idx >= s.B * HW) return;
-  const int64_t b = idx / HW, p = idx - b * HW, y = p / s.W, x = p - y * s.W;
-  const PixelTaps<A> t = pixel_taps<A>(s, y, x, to_acc<A>(guide[idx]));
+  const int64_t x = static_cast<int64_t>(blockIdx.x) * kTileX + threadIdx.x;
+  const int64_t y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
+  const int64_t b = blockIdx.z;
+  if (x >= s.W || y >= s.H) return;
+  const int64_t HW = s.H * s.W, p = y * s.W + x;
+  const PixelTaps<A> t = pixel_taps<A>(s, y, x, to_acc<A>(guide[b * HW + p]));
   const T* grid_b = grid_cl + b * s.GD * s.GH * s.GW * s.Cg;
-  const T* in = input + b * s.Cin * HW + p;
-  T* o = out + b * s.Cout * HW + p;
-  // Channels run in order c = co*K + i; (co, i) advance with them.
-  int64_t co = 0, i = 0;
-  const T* v = in;
+  // Channels run in order c = (g*kout + o)*K + i; the counters follow them.
+  const T* v = input + b * s.Cin * HW + p;  // input channel g*kin of the current group
+  T* o_ptr = out + b * s.Cout * HW + p;     // output channel g*kout + o
+  int64_t i = 0, o = 0;
   A acc = A(0);
   for (int64_t c0 = 0; c0 < s.Cg; c0 += VEC) {
     A a[VEC];
@@ -135,11 +144,14 @@ __global__ void __launch_bounds__(kThreads)
     for (int k = 0; k < VEC; ++k) {
       acc += i < s.kin ? a[k] * to_acc<A>(v[i * HW]) : a[k];
       if (++i == s.K) {
-        o[co * HW] = from_acc<T>(acc);
+        *o_ptr = from_acc<T>(acc);
+        o_ptr += HW;
         acc = A(0);
         i = 0;
-        ++co;
-        v = in + (co / s.kout) * s.kin * HW;
+        if (++o == s.kout) {
+          o = 0;
+          v += s.kin * HW;
+        }
       }
     }
   }
@@ -151,11 +163,12 @@ __global__ void __launch_bounds__(kThreads)
                            const T* __restrict__ guide, const T* __restrict__ input,
                            const T* __restrict__ grad_out, T* __restrict__ grad_input,
                            T* __restrict__ grad_guide) {
-  const int64_t HW = s.H * s.W;
-  const int64_t idx = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
-  if (idx >= s.B * HW) return;
-  const int64_t b = idx / HW, p = idx - b * HW, y = p / s.W, x = p - y * s.W;
-  const PixelTaps<A> t = pixel_taps<A>(s, y, x, to_acc<A>(guide[idx]));
+  const int64_t x = static_cast<int64_t>(blockIdx.x) * kTileX + threadIdx.x;
+  const int64_t y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
+  const int64_t b = blockIdx.z;
+  if (x >= s.W || y >= s.H) return;
+  const int64_t HW = s.H * s.W, p = y * s.W + x;
+  const PixelTaps<A> t = pixel_taps<A>(s, y, x, to_acc<A>(guide[b * HW + p]));
   const T* grid_b = grid_cl + b * s.GD * s.GH * s.GW * s.Cg;
   const T* in = input + b * s.Cin * HW + p;
   const T* go = grad_out + b * s.Cout * HW + p;
@@ -182,118 +195,144 @@ __global__ void __launch_bounds__(kThreads)
       if (gin && is_input) gin[(g * s.kin + i) * HW] = from_acc<T>(acc);
     }
   }
-  if (grad_guide) grad_guide[idx] = from_acc<T>(gguide);
+  if (grad_guide) grad_guide[b * HW + p] = from_acc<T>(gguide);
 }
 
-// Pixels staged per round in shared memory, and its layout: channel rows of
-// (pixels + 1) values, the +1 keeping threads that read different channels of one
-// pixel on different banks.
-struct Staging {
-  int pixels;
-  size_t bytes(const SliceShape& s, size_t acc_size) const {
-    return (s.Cin + s.Cout) * (pixels + 1) * acc_size + pixels * (2 * acc_size + 2 * sizeof(int));
+// Launch geometry of the grid gradient: channels per block (a chunk of Cg), thread
+// groups ("parts") sharing a chunk's pixels, and pixels staged per round.
+struct GridGradLayout {
+  int channels, parts, pixels;
+  size_t smem_bytes(const SliceShape& s, size_t acc) const {
+    return pixels * (sizeof(int64_t) + 2 * sizeof(int)) +
+           (size_t(parts) * 4 * s.GD * channels + (s.Cin + s.Cout) * (pixels + 1) + pixels * 6) * acc;
   }
 };
 
-Staging staging_for(const SliceShape& s, size_t acc_size) {
-  const size_t budget = 40 * 1024;
-  int pixels = static_cast<int>(budget / ((s.Cin + s.Cout + 2) * acc_size + 2 * sizeof(int))) - 1;
-  return Staging{std::max(1, std::min(64, pixels))};
+GridGradLayout grid_grad_layout(const SliceShape& s, size_t acc) {
+  const size_t budget = 48 * 1024;
+  GridGradLayout l{static_cast<int>(std::min<int64_t>(s.Cg, kThreads)), 1, 32};
+  const size_t per_pixel = (s.Cin + s.Cout) * acc;  // staged channel values
+  if (per_pixel * (l.pixels + 1) > budget / 2)
+    l.pixels = static_cast<int>(std::max<size_t>(1, budget / 2 / per_pixel - 1));
+  while (l.channels > 1 && l.smem_bytes(s, acc) > budget) l.channels = (l.channels + 1) / 2;
+  // Few channels (HDRNet: 12): several thread groups split the pixels.
+  while ((l.parts + 1) * l.channels <= kThreads) {
+    GridGradLayout more{l.channels, l.parts + 1, l.pixels};
+    if (more.smem_bytes(s, acc) > budget) break;
+    l = more;
+  }
+  return l;
 }
 
+// One block: cell (gy, gx) = (2*blockIdx.y + py, 2*blockIdx.x + px); blockIdx.z runs over
+// (image, channel chunk). accum (B, Cg, GD, GH, GW) receives += of the 2x2 cells.
 template <typename T, typename A>
 __global__ void __launch_bounds__(kThreads)
-    backward_grid_kernel(const SliceShape s, const int pixels_per_round, const int64_t splits,
+    backward_grid_kernel(const SliceShape s, const GridGradLayout l, const int px, const int py,
                          const T* __restrict__ guide, const T* __restrict__ input,
-                         const T* __restrict__ grad_out, T* __restrict__ grad_grid,
-                         A* __restrict__ partial) {
-  extern __shared__ unsigned char smem_raw[];
-  const int P = pixels_per_round, stride = P + 1;
-  A* s_gout = reinterpret_cast<A*>(smem_raw);
-  A* s_in = s_gout + s.Cout * stride;
-  A* s_a0 = s_in + s.Cin * stride;
-  A* s_a1 = s_a0 + P;
-  int* s_z0 = reinterpret_cast<int*>(s_a1 + P);
-  int* s_z1 = s_z0 + P;
+                         const T* __restrict__ grad_out, A* __restrict__ accum) {
+  const int64_t gx = 2 * static_cast<int64_t>(blockIdx.x) + px;
+  const int64_t gy = 2 * static_cast<int64_t>(blockIdx.y) + py;
+  if (gx >= s.GW || gy >= s.GH) return;  // uniform over the block
+  const int64_t chunks = (s.Cg + l.channels - 1) / l.channels;
+  const int64_t b = blockIdx.z / chunks, c_begin = (blockIdx.z - b * chunks) * l.channels;
+  const int n_ch = static_cast<int>(min(static_cast<int64_t>(l.channels), s.Cg - c_begin));
 
-  const int64_t cells = s.GH * s.GW;
-  const int64_t b = blockIdx.x / cells, cell = blockIdx.x - b * cells;
-  const int64_t gy = cell / s.GW, gx = cell - gy * s.GW;
-  const int64_t cz = static_cast<int64_t>(blockIdx.y) * blockDim.x + threadIdx.x;
-  const bool active = cz < s.Cg * s.GD;
-  const int64_t c = active ? cz / s.GD : 0, z = active ? cz - c * s.GD : 0;
+  extern __shared__ unsigned char smem_raw[];
+  const int P = l.pixels, stride = P + 1, CC = l.channels;
+  // Widest types first, so that every array is aligned.
+  int64_t* s_pix = reinterpret_cast<int64_t*>(smem_raw);            // [P] pixel offsets
+  A* s_acc = reinterpret_cast<A*>(s_pix + P);                       // [part][slot][z][CC]
+  A* s_gout = s_acc + static_cast<size_t>(l.parts) * 4 * s.GD * CC;  // [Cout][stride]
+  A* s_in = s_gout + s.Cout * stride;                               // [Cin][stride]
+  A* s_w = s_in + s.Cin * stride;                                   // [P][4 slots, 2 depth]
+  int* s_z = reinterpret_cast<int*>(s_w + P * 6);                   // [P][2] depth bins
+
+  const int part = threadIdx.x / CC, cl = threadIdx.x - part * CC;
+  const bool active = part < l.parts && cl < n_ch;
+  const int64_t c = c_begin + cl;
   const int64_t co = c / s.K, i = c - co * s.K;
   const int64_t ci = (co / s.kout) * s.kin + i;
   const bool is_input = i < s.kin;
+  A* acc = s_acc + static_cast<size_t>(part) * 4 * s.GD * CC + cl;
+  for (int64_t k = threadIdx.x; k < static_cast<int64_t>(l.parts) * 4 * s.GD * CC; k += blockDim.x)
+    s_acc[k] = A(0);
 
-  int64_t ylo, yhi, xlo, xhi;
-  pixel_range_of_cell(gy, s.H, s.GH, &ylo, &yhi);
-  pixel_range_of_cell(gx, s.W, s.GW, &xlo, &xhi);
-  // This split's share of the footprint rows.
-  const int64_t rows = yhi - ylo + 1, per_split = (rows + splits - 1) / splits;
-  const int64_t y_begin = ylo + blockIdx.z * per_split;
-  const int64_t y_end = min(yhi + 1, y_begin + per_split);
-  const int64_t width = xhi - xlo + 1;
-  const int64_t n = y_end > y_begin ? (y_end - y_begin) * width : 0;
+  // The block's pixels: lower tap (gy, gx) on both axes.
+  const int64_t ya = first_pixel_from_cell<A>(gy, s.H, s.GH), yb = first_pixel_from_cell<A>(gy + 1, s.H, s.GH);
+  const int64_t xa = first_pixel_from_cell<A>(gx, s.W, s.GW), xb = first_pixel_from_cell<A>(gx + 1, s.W, s.GW);
+  const int64_t width = xb - xa, n = (yb - ya) * width;
   const int64_t HW = s.H * s.W;
   const T* guide_b = guide + b * HW;
   const T* in_b = input + b * s.Cin * HW;
   const T* gout_b = grad_out + b * s.Cout * HW;
+  const int n_stage = static_cast<int>(s.Cin + s.Cout);
 
-  A acc = A(0);
   for (int64_t base = 0; base < n; base += P) {
     const int count = static_cast<int>(min(static_cast<int64_t>(P), n - base));
-    __syncthreads();  // the previous round's reads are done
-    // Weights of this cell for each staged pixel, zero where the cell is no tap of it.
+    __syncthreads();  // previous round fully consumed (and s_acc zeroed on the first)
     for (int k = threadIdx.x; k < count; k += blockDim.x) {
-      const int64_t q = base + k, y = y_begin + q / width, x = xlo + q % width;
+      const int64_t q = base + k, y = ya + q / width, x = xa + q % width;
       const Taps<A> ty = spatial_taps<A>(y, s.H, s.GH), tx = spatial_taps<A>(x, s.W, s.GW);
-      const A wy = (ty.i0 == gy ? ty.w0 : A(0)) + (ty.i1 == gy ? ty.w1 : A(0));
-      const A wx = (tx.i0 == gx ? tx.w0 : A(0)) + (tx.i1 == gx ? tx.w1 : A(0));
       const Taps<A> tz = depth_taps<A>(to_acc<A>(guide_b[y * s.W + x]), s.GD, s.llt);
-      s_a0[k] = wy * wx * tz.w0;
-      s_a1[k] = wy * wx * tz.w1;
-      s_z0[k] = static_cast<int>(tz.i0);
-      s_z1[k] = static_cast<int>(tz.i1);
+      // Slot (sy, sx) is cell (gy + sy, gx + sx); taps clamped onto one cell add up.
+      const A wy0 = ty.w0 + (ty.i1 == gy ? ty.w1 : A(0)), wy1 = ty.i1 == gy ? A(0) : ty.w1;
+      const A wx0 = tx.w0 + (tx.i1 == gx ? tx.w1 : A(0)), wx1 = tx.i1 == gx ? A(0) : tx.w1;
+      A* w = s_w + k * 6;
+      w[0] = wy0 * wx0;
+      w[1] = wy0 * wx1;
+      w[2] = wy1 * wx0;
+      w[3] = wy1 * wx1;
+      w[4] = tz.w0;
+      w[5] = tz.w1;
+      s_z[2 * k] = static_cast<int>(tz.i0);
+      s_z[2 * k + 1] = static_cast<int>(tz.i1);
+      s_pix[k] = y * s.W + x;
     }
-    // Channel values of the staged pixels; consecutive threads read consecutive pixels.
-    for (int64_t e = threadIdx.x; e < (s.Cin + s.Cout) * count; e += blockDim.x) {
-      const int64_t ch = e / count, k = e - ch * count;
-      const int64_t q = base + k, y = y_begin + q / width, x = xlo + q % width;
-      const int64_t pix = y * s.W + x;
+    __syncthreads();
+    for (int e = threadIdx.x; e < n_stage * count; e += blockDim.x) {
+      const int ch = e / count, k = e - ch * count;
       if (ch < s.Cout)
-        s_gout[ch * stride + k] = to_acc<A>(gout_b[ch * HW + pix]);
+        s_gout[ch * stride + k] = to_acc<A>(gout_b[ch * HW + s_pix[k]]);
       else
-        s_in[(ch - s.Cout) * stride + k] = to_acc<A>(in_b[(ch - s.Cout) * HW + pix]);
+        s_in[(ch - s.Cout) * stride + k] = to_acc<A>(in_b[(ch - s.Cout) * HW + s_pix[k]]);
     }
     __syncthreads();
     if (active) {
       const A* gorow = s_gout + co * stride;
       const A* inrow = s_in + (is_input ? ci : 0) * stride;
-      for (int k = 0; k < count; ++k) {
-        const A w = (s_z0[k] == z ? s_a0[k] : A(0)) + (s_z1[k] == z ? s_a1[k] : A(0));
-        acc += w * gorow[k] * (is_input ? inrow[k] : A(1));
+      for (int k = part; k < count; k += l.parts) {
+        const A d = gorow[k] * (is_input ? inrow[k] : A(1));
+        const A* w = s_w + k * 6;
+        const int z0 = s_z[2 * k], z1 = s_z[2 * k + 1];
+#pragma unroll
+        for (int slot = 0; slot < 4; ++slot) {
+          const A ws = w[slot] * d;
+          if (ws != A(0)) {
+            acc[(slot * s.GD + z0) * CC] += ws * w[4];
+            acc[(slot * s.GD + z1) * CC] += ws * w[5];
+          }
+        }
       }
     }
   }
-  if (!active) return;
-  const int64_t out_index = (((b * s.Cg + c) * s.GD + z) * s.GH + gy) * s.GW + gx;
-  if (partial) {
-    partial[blockIdx.z * s.B * s.Cg * s.GD * cells + out_index] = acc;
-  } else {
-    grad_grid[out_index] = from_acc<T>(acc);
+  __syncthreads();
+  // Fixed-order sum over the parts, added into the four cells.
+  for (int64_t k = threadIdx.x; k < 4 * s.GD * n_ch; k += blockDim.x) {
+    const int64_t ch = k % n_ch, rest = k / n_ch, z = rest % s.GD, slot = rest / s.GD;
+    const int64_t cy = gy + slot / 2, cx = gx + slot % 2;
+    if (cy >= s.GH || cx >= s.GW) continue;
+    A sum = A(0);
+    for (int pt = 0; pt < l.parts; ++pt) sum += s_acc[((pt * 4 + slot) * s.GD + z) * CC + ch];
+    accum[(((b * s.Cg + c_begin + ch) * s.GD + z) * s.GH + cy) * s.GW + cx] += sum;
   }
 }
 
 template <typename T, typename A>
 __global__ void __launch_bounds__(kThreads)
-    reduce_splits_kernel(const A* __restrict__ partial, int64_t splits, int64_t n,
-                         T* __restrict__ grad_grid) {
+    convert_kernel(const A* __restrict__ src, int64_t n, T* __restrict__ dst) {
   const int64_t idx = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
-  if (idx >= n) return;
-  A sum = A(0);
-  for (int64_t k = 0; k < splits; ++k) sum += partial[k * n + idx];  // fixed order
-  grad_grid[idx] = from_acc<T>(sum);
+  if (idx < n) dst[idx] = from_acc<T>(src[idx]);
 }
 
 unsigned int blocks_for(int64_t n) { return static_cast<unsigned int>((n + kThreads - 1) / kThreads); }
@@ -303,65 +342,57 @@ unsigned int blocks_for(int64_t n) { return static_cast<unsigned int>((n + kThre
 template <typename T>
 cudaError_t forward(const SliceShape& s, const T* grid_cl, const T* guide, const T* input, T* out,
                     cudaStream_t stream) {
-  const int64_t n = s.B * s.H * s.W;
-  if (n == 0) return cudaSuccess;
+  if (s.B * s.H * s.W == 0) return cudaSuccess;
   using A = acc_t<T>;
+  const dim3 threads(kTileX, kTileY);
   if (sizeof(T) == 4 && sizeof(A) == 4 && s.Cg % 4 == 0)
-    forward_kernel<T, A, 4><<<blocks_for(n), kThreads, 0, stream>>>(s, grid_cl, guide, input, out);
+    forward_kernel<T, A, 4><<<pixel_blocks(s), threads, 0, stream>>>(s, grid_cl, guide, input, out);
   else
-    forward_kernel<T, A, 1><<<blocks_for(n), kThreads, 0, stream>>>(s, grid_cl, guide, input, out);
+    forward_kernel<T, A, 1><<<pixel_blocks(s), threads, 0, stream>>>(s, grid_cl, guide, input, out);
   return cudaGetLastError();
 }
 
 template <typename T>
 cudaError_t backward_pixels(const SliceShape& s, const T* grid_cl, const T* guide, const T* input,
                             const T* grad_out, T* grad_input, T* grad_guide, cudaStream_t stream) {
-  const int64_t n = s.B * s.H * s.W;
-  if (n == 0 || (!grad_input && !grad_guide)) return cudaSuccess;
-  backward_pixels_kernel<T, acc_t<T>><<<blocks_for(n), kThreads, 0, stream>>>(
+  if (s.B * s.H * s.W == 0 || (!grad_input && !grad_guide)) return cudaSuccess;
+  backward_pixels_kernel<T, acc_t<T>><<<pixel_blocks(s), dim3(kTileX, kTileY), 0, stream>>>(
       s, grid_cl, guide, input, grad_out, grad_input, grad_guide);
   return cudaGetLastError();
 }
 
-GridGradPlan plan_backward_grid(const SliceShape& s, bool accumulator_is_output, int sm_count) {
-  const int64_t chunks = (s.Cg * s.GD + kThreads - 1) / kThreads;
-  const int64_t blocks = s.B * s.GH * s.GW * chunks;
-  int64_t ylo, yhi;
-  pixel_range_of_cell(0, s.H, s.GH, &ylo, &yhi);
-  const int64_t rows = yhi - ylo + 1;
-  // Enough blocks to fill the card several times over, never more splits than rows.
-  const int64_t target = 8 * static_cast<int64_t>(sm_count);
-  int64_t splits = blocks >= target ? 1 : (target + blocks - 1) / blocks;
-  splits = std::max<int64_t>(1, std::min<int64_t>({splits, rows, 64}));
-  const int64_t numel = s.B * s.Cg * s.GD * s.GH * s.GW;
-  const bool direct = splits == 1 && accumulator_is_output;
-  return GridGradPlan{splits, direct ? 0 : splits * numel};
+int64_t backward_grid_workspace(const SliceShape& s, bool accumulator_is_output) {
+  return accumulator_is_output ? 0 : s.B * s.Cg * s.GD * s.GH * s.GW;
 }
 
 template <typename T, typename A>
-cudaError_t backward_grid(const SliceShape& s, const GridGradPlan& plan, const T* guide,
-                          const T* input, const T* grad_out, T* grad_grid, A* workspace,
-                          cudaStream_t stream) {
+cudaError_t backward_grid(const SliceShape& s, const T* guide, const T* input, const T* grad_out,
+                          T* grad_grid, A* workspace, cudaStream_t stream) {
   const int64_t numel = s.B * s.Cg * s.GD * s.GH * s.GW;
   if (numel == 0) return cudaSuccess;
-  const Staging st = staging_for(s, sizeof(A));
-  const size_t smem = st.bytes(s, sizeof(A));
-  auto kernel = backward_grid_kernel<T, A>;
-  if (smem > 48 * 1024) {
-    cudaError_t e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                         static_cast<int>(smem));
+  A* accum = workspace ? workspace : reinterpret_cast<A*>(grad_grid);
+  cudaError_t e = cudaMemsetAsync(accum, 0, numel * sizeof(A), stream);
+  if (e != cudaSuccess) return e;
+  const GridGradLayout l = grid_grad_layout(s, sizeof(A));
+  const size_t smem = l.smem_bytes(s, sizeof(A));
+  if (smem > 48 * 1024) {  // only for extreme channel or bin counts
+    e = cudaFuncSetAttribute(backward_grid_kernel<T, A>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                             static_cast<int>(smem));
     if (e != cudaSuccess) return e;
   }
-  const dim3 grid(static_cast<unsigned int>(s.B * s.GH * s.GW),
-                  static_cast<unsigned int>((s.Cg * s.GD + kThreads - 1) / kThreads),
-                  static_cast<unsigned int>(plan.splits));
-  kernel<<<grid, kThreads, smem, stream>>>(s, st.pixels, plan.splits, guide, input, grad_out,
-                                           grad_grid, workspace);
-  cudaError_t e = cudaGetLastError();
-  if (e != cudaSuccess || !workspace) return e;
-  reduce_splits_kernel<T, A><<<blocks_for(numel), kThreads, 0, stream>>>(workspace, plan.splits,
-                                                                         numel, grad_grid);
-  return cudaGetLastError();
+  const int64_t chunks = (s.Cg + l.channels - 1) / l.channels;
+  const dim3 blocks(static_cast<unsigned int>((s.GW + 1) / 2), static_cast<unsigned int>((s.GH + 1) / 2),
+                    static_cast<unsigned int>(s.B * chunks));
+  for (int color = 0; color < 4; ++color) {  // fixed order: (0,0), (1,0), (0,1), (1,1)
+    backward_grid_kernel<T, A><<<blocks, kThreads, smem, stream>>>(s, l, color & 1, color >> 1, guide,
+                                                                  input, grad_out, accum);
+    if ((e = cudaGetLastError()) != cudaSuccess) return e;
+  }
+  if (workspace) {
+    convert_kernel<T, A><<<blocks_for(numel), kThreads, 0, stream>>>(workspace, numel, grad_grid);
+    e = cudaGetLastError();
+  }
+  return e;
 }
 
 #define BS_INSTANTIATE(T)                                                                     \
@@ -369,9 +400,8 @@ cudaError_t backward_grid(const SliceShape& s, const GridGradPlan& plan, const T
                                   cudaStream_t);                                              \
   template cudaError_t backward_pixels<T>(const SliceShape&, const T*, const T*, const T*,      \
                                           const T*, T*, T*, cudaStream_t);                    \
-  template cudaError_t backward_grid<T, acc_t<T>>(const SliceShape&, const GridGradPlan&,       \
-                                                  const T*, const T*, const T*, T*, acc_t<T>*, \
-                                                  cudaStream_t);
+  template cudaError_t backward_grid<T, acc_t<T>>(const SliceShape&, const T*, const T*,        \
+                                                  const T*, T*, acc_t<T>*, cudaStream_t);
 BS_INSTANTIATE(float)
 BS_INSTANTIATE(double)
 BS_INSTANTIATE(__half)

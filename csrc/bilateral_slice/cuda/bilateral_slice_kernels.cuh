@@ -21,20 +21,14 @@ cudaError_t backward_pixels(const SliceShape& s, const T* grid_cl, const T* guid
                             const T* input, const T* grad_out, T* grad_input, T* grad_guide,
                             cudaStream_t stream);
 
-// How the grid gradient is split: `splits` blocks share each cell's footprint, each
-// writing a partial sum that a second kernel adds in a fixed order. The launcher
-// allocates workspace_elements() accumulator values (float, or double for double).
-struct GridGradPlan {
-  int64_t splits;
-  int64_t workspace_elements;
-};
-GridGradPlan plan_backward_grid(const SliceShape& s, bool accumulator_is_output, int sm_count);
+// grad_grid (B, Cg, GD, GH, GW). The kernels accumulate in acc (float, or double for
+// double): when T is not that type, the launcher passes a workspace of
+// backward_grid_workspace() accumulators, otherwise null.
+int64_t backward_grid_workspace(const SliceShape& s, bool accumulator_is_output);
 
-// grad_grid (B, Cg, GD, GH, GW). workspace: plan.workspace_elements accumulators or null.
 template <typename T, typename A>
-cudaError_t backward_grid(const SliceShape& s, const GridGradPlan& plan, const T* guide,
-                          const T* input, const T* grad_out, T* grad_grid, A* workspace,
-                          cudaStream_t stream);
+cudaError_t backward_grid(const SliceShape& s, const T* guide, const T* input, const T* grad_out,
+                          T* grad_grid, A* workspace, cudaStream_t stream);
 
 }  // namespace cuda
 }  // namespace bilateral_slice
