@@ -3,16 +3,17 @@
 # sm_90, run the whole test suite (the CUDA tests included), then the op benchmark.
 # Everything lands in $OUT (at most 8 files come back): build.log, tests.log,
 # system.txt, op_cuda.md, op_cuda.json, bench.log.
-#   bash bench/device_run.sh [--no-tests] [--no-bench] [--bench-args "..."]
+#   bash bench/device_run.sh [--no-tests] [--no-bench] [--bench-args "..."] [--test-args "-k cuda"]
 set -uo pipefail
 OUT=${OUT:-/tmp/device_out}
 mkdir -p "$OUT"
-run_tests=1 run_bench=1 bench_args="--compile-reference"
+run_tests=1 run_bench=1 bench_args="--compile-reference" test_args=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --no-tests) run_tests=0 ;;
     --no-bench) run_bench=0 ;;
     --bench-args) bench_args="$2"; shift ;;
+    --test-args) test_args="$2"; shift ;;
   esac
   shift
 done
@@ -37,7 +38,7 @@ echo "build: $(( $(date +%s) - start )) s"
 python3 -c "import bilateral_slice as b; print('available on cuda:', b.available_backends('cuda'))"
 if [ $run_tests = 1 ]; then
   start=$(date +%s)
-  BILATERAL_SLICE_REQUIRE=native,warp timeout 330 python3 -m pytest -q -p no:cacheprovider tests \
+  BILATERAL_SLICE_REQUIRE=native,warp timeout 330 python3 -m pytest -q -p no:cacheprovider tests $test_args \
     > "$OUT/tests.log" 2>&1
   echo "tests: rc=$? in $(( $(date +%s) - start )) s"; tail -15 "$OUT/tests.log"
 fi

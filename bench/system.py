@@ -17,11 +17,11 @@ def cpu_name():
 
 
 def warp_version():
-    try:
-        import warp
+    from importlib import metadata
 
-        return warp.config.version
-    except ImportError:
+    try:
+        return metadata.version("warp-lang")
+    except metadata.PackageNotFoundError:
         return None
 
 

@@ -15,7 +15,10 @@ from typing import Any
 import torch
 import warp as wp
 
-wp.config.quiet = True  # no banner or per-module compile messages in users' logs
+# No banner or per-module compile messages in users' logs (quiet: warp 1.0; log_level: newer).
+wp.config.quiet = True
+if hasattr(wp, "LOG_WARNING"):
+    wp.config.log_level = wp.LOG_WARNING
 
 _INT32_MAX = 2**31 - 1
 _initialized = False
