@@ -51,3 +51,36 @@ def test_extension_built_for_this_torch():
     if _extension.C is None:
         pytest.skip(_extension.UNAVAILABLE_REASON)
     assert _extension.C.torch_version == torch.__version__
+
+
+def test_missing_extension_falls_back_with_a_warning():
+    # As after an install without a compiler: importing works, native is unavailable
+    # with its reason, "auto" runs on another backend.
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, warnings; sys.modules['bilateral_slice._C'] = None\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always')\n"
+        "    import bilateral_slice as b\n"
+        "assert any('not built' in str(x.message) for x in w), [str(x.message) for x in w]\n"
+        "assert 'native' not in b.available_backends('cpu')\n"
+        "import torch\n"
+        "out = b.bilateral_slice_apply(torch.randn(1, 4, 2, 2, 2), torch.rand(1, 5, 5), torch.randn(1, 2, 5, 5))\n"
+        "print(out.shape)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert "torch.Size([1, 2, 5, 5])" in result.stdout
+
+
+def test_extension_built_for_another_torch_asks_for_a_rebuild(monkeypatch):
+    import sys
+    import types
+
+    fake = types.ModuleType("bilateral_slice._C")
+    fake.torch_version, fake.with_cuda = "0.0.1", 0
+    monkeypatch.setitem(sys.modules, "bilateral_slice._C", fake)
+    with pytest.raises(ImportError, match="built against torch 0.0.1.*rebuild"):
+        _extension._load()

@@ -83,3 +83,17 @@ def test_native_rejects_half_on_cpu_with_reason():
     pytest.importorskip("bilateral_slice._C")
     with pytest.raises(RuntimeError, match="supports .*float32.*not torch.float16"):
         bilateral_slice_apply(*_ok(dtype=torch.float16), has_offset=True, backend="native")
+
+
+@pytest.mark.parametrize("backend, device", FUSED)
+def test_non_contiguous_and_channels_last_inputs(backend, device):
+    g = torch.Generator().manual_seed(3)
+    grid = torch.randn(2, 3, 4, 4, 12, generator=g, dtype=torch.float64).permute(0, 4, 1, 2, 3)
+    guide = torch.rand(2, 9, 8, generator=g, dtype=torch.float64).transpose(1, 2)
+    inp = torch.randn(2, 3, 8, 9, generator=g, dtype=torch.float64).contiguous(
+        memory_format=torch.channels_last)
+    args = [t.to(device) for t in (grid, guide, inp)]
+    assert not args[0].is_contiguous() and not args[1].is_contiguous()
+    out = bilateral_slice_apply(*args, has_offset=True, backend=backend)
+    ref = bilateral_slice_apply(*[t.contiguous() for t in args], has_offset=True, backend="reference")
+    torch.testing.assert_close(out, ref)
