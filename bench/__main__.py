@@ -26,7 +26,38 @@ def _parser():
     op.add_argument("--warmup", type=int, default=3)
     op.add_argument("--repeat", type=int, default=10)
     op.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
+    enc = sub.add_parser("encoder", help="GAVE encoder forward+backward of both views: fused vs reference slicing")
+    enc.add_argument("--device", default="cpu")
+    enc.add_argument("--batch", type=int, default=None, help="default: 8 on CUDA, 2 on the CPU")
+    enc.add_argument("--size", type=int, default=128)
+    enc.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     return p
+
+
+def _write(out, stem, markdown, result):
+    os.makedirs(out, exist_ok=True)
+    path = os.path.join(out, stem)
+    with open(path + ".md", "w") as f:
+        f.write(markdown)
+    with open(path + ".json", "w") as f:
+        json.dump(result, f, indent=2)
+    print(f"[bench] wrote {path}.md and {path}.json", file=sys.stderr)
+
+
+def run_encoder(args):
+    import torch
+
+    from . import encoder, system
+
+    device = torch.device(args.device)
+    B = args.batch or (8 if device.type == "cuda" else 2)
+    info = system.describe(device)
+    rows = encoder.run(device, B, args.size)
+    markdown = "\n".join([f"# GAVE encoder benchmark ({device.type})", "", system.markdown_header(info),
+                          "", encoder.markdown(rows), ""])
+    print(markdown)
+    _write(args.out or os.path.join(RESULTS, system.machine_slug(info)), f"encoder_{device.type}",
+           markdown, {"system": info, "rows": rows})
 
 
 def run_op(args):
@@ -65,20 +96,16 @@ def run_op(args):
                         f" | {f['backward_memory_floor_ms']:.3f} / {f['backward_compute_floor_ms']:.3f} |")
     markdown = "\n".join(text) + "\n"
     print(markdown)
-    out = args.out or os.path.join(RESULTS, system.machine_slug(info))
-    os.makedirs(out, exist_ok=True)
-    stem = os.path.join(out, f"op_{device.type}")
-    with open(stem + ".md", "w") as f:
-        f.write(markdown)
-    with open(stem + ".json", "w") as f:
-        json.dump(result, f, indent=2)
-    print(f"[bench] wrote {stem}.md and {stem}.json", file=sys.stderr)
+    _write(args.out or os.path.join(RESULTS, system.machine_slug(info)), f"op_{device.type}",
+           markdown, result)
 
 
 def main():
     args = _parser().parse_args()
     if args.command == "op":
         run_op(args)
+    elif args.command == "encoder":
+        run_encoder(args)
 
 
 if __name__ == "__main__":

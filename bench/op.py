@@ -82,7 +82,7 @@ def flops(cfg):
 
 
 def run_config(cfg, device, dtype=torch.float32, compile_reference=False, warmup=3, repeat=10,
-               progress=None):
+               progress=None, memory=True):
     pool = [make_inputs(cfg, device, dtype, seed) for seed in range(POOL)]
     elem = torch.empty((), dtype=dtype).element_size()
     out_bytes = cfg.B * cfg.Cout * cfg.H * cfg.W * elem
@@ -120,7 +120,9 @@ def run_config(cfg, device, dtype=torch.float32, compile_reference=False, warmup
         t_fwd = median_ms(forward, device, warmup, repeat, setup=next_inputs)
         t_bwd = median_ms(backward, device, warmup, repeat, setup=forward_for_backward)
         t_all = median_ms(fwd_bwd, device, warmup, repeat, setup=next_inputs)
-        if device.type == "cpu":
+        if not memory:
+            peak = 0
+        elif device.type == "cpu":
             peak = cpu_peak_in_subprocess([cfg.name, label])["peak_bytes"]
         else:
             arg = next_inputs()
