@@ -91,30 +91,25 @@ def depth_taps(guide: Any, GD: int, llt: int):
 
 
 @wp.func
-def blend8(grid: wp.array(dtype=Any, ndim=4), b: int, c: int, z0: int, z1: int, y0: int,
-           y1: int, x0: int, x1: int, wz0: Any, wz1: Any, ty: Any, tx: Any):
-    # grid is (B, Cg, GD, GH*GW); y0, y1 come premultiplied by GW.
-    one = type(ty)(1.0)
-    row00 = (one - tx) * grid[b, c, z0, y0 + x0] + tx * grid[b, c, z0, y0 + x1]
-    row01 = (one - tx) * grid[b, c, z0, y1 + x0] + tx * grid[b, c, z0, y1 + x1]
-    row10 = (one - tx) * grid[b, c, z1, y0 + x0] + tx * grid[b, c, z1, y0 + x1]
-    row11 = (one - tx) * grid[b, c, z1, y1 + x0] + tx * grid[b, c, z1, y1 + x1]
-    return wz0 * ((one - ty) * row00 + ty * row01) + wz1 * ((one - ty) * row10 + ty * row11)
+def pixel_cells(y: int, x: int, H: int, W: int, GH: int, GW: int, one: Any):
+    """A pixel's spatial taps: row offsets y0*GW, y1*GW into the flattened cells, the
+    columns x0, x1 and the weights ty, tx of y1 and x1."""
+    y0, y1, ty = axis_tap(y, H, GH, one)
+    x0, x1, tx = axis_tap(x, W, GW, one)
+    return y0 * GW, y1 * GW, ty, x0, x1, tx
 
 
 @wp.func
-def blend8x2(grid: wp.array(dtype=Any, ndim=4), b: int, c: int, z0: int, z1: int, y0: int,
-             y1: int, x0: int, x1: int, wz0: Any, wz1: Any, dw0: Any, dw1: Any, ty: Any,
-             tx: Any):
-    """blend8 with the depth weights and with their derivatives, from one set of loads."""
+def depth_bins(grid: wp.array(dtype=Any, ndim=4), b: int, c: int, z0: int, z1: int, y0: int,
+               y1: int, x0: int, x1: int, ty: Any, tx: Any):
+    """Channel c bilinearly interpolated at the pixel in its two depth bins z0, z1 (the
+    grid is (B, Cg, GD, GH*GW); y0, y1 come premultiplied by GW)."""
     one = type(ty)(1.0)
     row00 = (one - tx) * grid[b, c, z0, y0 + x0] + tx * grid[b, c, z0, y0 + x1]
     row01 = (one - tx) * grid[b, c, z0, y1 + x0] + tx * grid[b, c, z0, y1 + x1]
     row10 = (one - tx) * grid[b, c, z1, y0 + x0] + tx * grid[b, c, z1, y0 + x1]
     row11 = (one - tx) * grid[b, c, z1, y1 + x0] + tx * grid[b, c, z1, y1 + x1]
-    lo = (one - ty) * row00 + ty * row01
-    hi = (one - ty) * row10 + ty * row11
-    return wz0 * lo + wz1 * hi, dw0 * lo + dw1 * hi
+    return (one - ty) * row00 + ty * row01, (one - ty) * row10 + ty * row11
 
 
 @wp.kernel
@@ -126,21 +121,18 @@ def forward_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dtype=Any,
     H = guide.shape[1]
     W = guide.shape[2]
     g_val = guide[b, y, x]
-    one = type(g_val)(1.0)
-    y0, y1, ty = axis_tap(y, H, GH, one)
-    x0, x1, tx = axis_tap(x, W, GW, one)
-    y0 = y0 * GW
-    y1 = y1 * GW
+    y0, y1, ty, x0, x1, tx = pixel_cells(y, x, H, W, GH, GW, type(g_val)(1.0))
     z0, z1, wz0, wz1, dw0, dw1 = depth_taps(g_val, GD, llt)
     K = kin + has_offset
     for co in range(out.shape[1]):
         first = (co / kout) * kin
         acc = type(g_val)(0.0)
         for i in range(kin):
-            a = blend8(grid, b, co * K + i, z0, z1, y0, y1, x0, x1, wz0, wz1, ty, tx)
-            acc += a * inp[b, first + i, y, x]
+            lo, hi = depth_bins(grid, b, co * K + i, z0, z1, y0, y1, x0, x1, ty, tx)
+            acc += (wz0 * lo + wz1 * hi) * inp[b, first + i, y, x]
         if has_offset != 0:
-            acc += blend8(grid, b, co * K + kin, z0, z1, y0, y1, x0, x1, wz0, wz1, ty, tx)
+            lo, hi = depth_bins(grid, b, co * K + kin, z0, z1, y0, y1, x0, x1, ty, tx)
+            acc += wz0 * lo + wz1 * hi
         out[b, co, y, x] = acc
 
 
@@ -156,11 +148,7 @@ def backward_pixels_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dt
     H = guide.shape[1]
     W = guide.shape[2]
     g_val = guide[b, y, x]
-    one = type(g_val)(1.0)
-    y0, y1, ty = axis_tap(y, H, GH, one)
-    x0, x1, tx = axis_tap(x, W, GW, one)
-    y0 = y0 * GW
-    y1 = y1 * GW
+    y0, y1, ty, x0, x1, tx = pixel_cells(y, x, H, W, GH, GW, type(g_val)(1.0))
     z0, z1, wz0, wz1, dw0, dw1 = depth_taps(g_val, GD, llt)
     K = kin + has_offset
     groups = inp.shape[1] / kin
@@ -175,10 +163,10 @@ def backward_pixels_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dt
                 co = g * kout + o
                 go = gout[b, co, y, x]
                 c = co * K + i
-                a, da = blend8x2(grid, b, c, z0, z1, y0, y1, x0, x1, wz0, wz1, dw0, dw1, ty, tx)
+                lo, hi = depth_bins(grid, b, c, z0, z1, y0, y1, x0, x1, ty, tx)
                 if need_input != 0 and i < kin:
-                    acc += a * go
-                gg += da * go * v
+                    acc += (wz0 * lo + wz1 * hi) * go
+                gg += (dw0 * lo + dw1 * hi) * go * v
             if need_input != 0 and i < kin:
                 grad_input[b, g * kin + i, y, x] = acc
     if need_guide != 0:

@@ -64,6 +64,16 @@ inline SliceShape make_shape(const at::Tensor& grid, const at::Tensor& guide,
   return s;
 }
 
+inline void check_grad_output(const at::Tensor& grad_output, const at::Tensor& input,
+                              const SliceShape& s) {
+  TORCH_CHECK(grad_output.dim() == 4 && grad_output.size(0) == s.B && grad_output.size(1) == s.Cout &&
+                  grad_output.size(2) == s.H && grad_output.size(3) == s.W,
+              "bilateral_slice: grad_output must be (", s.B, ", ", s.Cout, ", ", s.H, ", ", s.W,
+              "), got ", grad_output.sizes());
+  TORCH_CHECK(grad_output.device() == input.device(),
+              "bilateral_slice: grad_output must be on the inputs' device");
+}
+
 // The kernels read the grid channel-last, (B, GD, GH, GW, Cg): a tap's channels are
 // then one contiguous vector. A copy of the grid's size, small beside the images.
 inline at::Tensor channel_last_grid(const at::Tensor& grid) {

@@ -420,11 +420,7 @@ Grads backward_cpu(const at::Tensor& grad_output, const at::Tensor& grid, const 
                    const std::string& mode, std::array<bool, 3> output_mask) {
   const SliceShape s = make_shape(grid, guide, input, groups, has_offset, mode);
   check_cpu_dtype(input);
-  TORCH_CHECK(grad_output.dim() == 4 && grad_output.size(0) == s.B &&
-                  grad_output.size(1) == s.Cout && grad_output.size(2) == s.H &&
-                  grad_output.size(3) == s.W,
-              "bilateral_slice: grad_output must be (", s.B, ", ", s.Cout, ", ", s.H, ", ", s.W,
-              "), got ", grad_output.sizes());
+  check_grad_output(grad_output, input, s);
   // Separate empty tensors for unrequested gradients: outputs must not alias.
   auto grad_grid = at::empty(output_mask[0] ? grid.sizes() : at::IntArrayRef{0}, input.options());
   auto grad_guide = at::empty(output_mask[1] ? guide.sizes() : at::IntArrayRef{0}, input.options());
