@@ -175,7 +175,9 @@ def backward_pixels_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dt
 
 @wp.func
 def pixel_range(cell: int, size: int, cells: int):
-    """Pixels [lo, hi] whose taps may touch `cell` (a conservative bound, as in geometry.h)."""
+    """Pixels [lo, hi] whose taps may touch `cell`: a bound a pixel or two wide, since
+    pixel u = (x + 0.5) * cells / size - 0.5 touches cells floor(u) and floor(u) + 1;
+    callers weigh each pixel by its exact taps."""
     scale = float(size) / float(cells)
     lo = int(wp.floor((float(cell) - 0.5) * scale - 0.5)) - 1
     hi = int(wp.ceil((float(cell) + 1.5) * scale - 0.5)) + 1

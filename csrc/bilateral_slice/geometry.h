@@ -103,21 +103,6 @@ BS_HOST_DEVICE Taps<A> depth_taps(A guide, int64_t GD, bool llt) {
   return r;
 }
 
-// Range of pixels [lo, hi] whose taps on one axis can touch `cell`; a slightly wide,
-// conservative bound: callers recompute the exact taps of each pixel in it.
-BS_HOST_DEVICE void pixel_range_of_cell(int64_t cell, int64_t size, int64_t cells,
-                                        int64_t* lo, int64_t* hi) {
-  // Pixel x touches cells floor(u) and floor(u)+1, with u = (x+0.5)*cells/size - 0.5.
-  // So u in [cell-1, cell+1) <=> x in [(cell-0.5)*size/cells - 0.5, (cell+1.5)*size/cells - 0.5).
-  const double scale = double(size) / double(cells);
-  int64_t a = static_cast<int64_t>(floor((double(cell) - 0.5) * scale - 0.5)) - 1;
-  int64_t b = static_cast<int64_t>(ceil((double(cell) + 1.5) * scale - 0.5)) + 1;
-  if (cell == 0) a = 0;                 // clamped taps of pixels left of the grid
-  if (cell == cells - 1) b = size - 1;  // and right of it
-  *lo = a < 0 ? 0 : a;
-  *hi = b > size - 1 ? size - 1 : b;
-}
-
 // First pixel whose lower tap on this axis is at least `cell` (size when none is):
 // the lower tap is nondecreasing in the pixel index, so the pixels whose lower tap is
 // exactly `cell` are [first_pixel_from_cell(cell), first_pixel_from_cell(cell + 1)).
