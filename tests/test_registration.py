@@ -1,0 +1,136 @@
+"""UR&R registration layers: correspondences, alignment, metrics."""
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from gave.alignment import correspondence_loss, randomized_procrustes, weighted_procrustes
+from gave.correspondence import correspondences, knn2, ratio_weight
+from gave.geometry import backproject, compose, invert, project, transform
+from gave.metrics import (chamfer, correspondence_accuracy, feature_match_recall, rotation_error,
+                          summary, translation_error)
+
+
+def random_pose(B, generator, angle=0.5, shift=0.5):
+    axis = F.normalize(torch.randn(B, 3, generator=generator, dtype=torch.float64), dim=-1)
+    theta = angle * torch.rand(B, 1, 1, generator=generator, dtype=torch.float64)
+    Kx = torch.zeros(B, 3, 3, dtype=torch.float64)
+    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    Kx = Kx - Kx.transpose(1, 2)
+    R = torch.eye(3, dtype=torch.float64) + theta.sin() * Kx + (1 - theta.cos()) * Kx @ Kx
+    t = shift * torch.randn(B, 3, 1, generator=generator, dtype=torch.float64)
+    return torch.cat([R, t], -1)
+
+
+def test_knn2_matches_brute_force_and_respects_validity():
+    g = torch.Generator().manual_seed(0)
+    q = F.normalize(torch.randn(2, 300, 8, generator=g), dim=-1)
+    r = F.normalize(torch.randn(2, 200, 8, generator=g), dim=-1)
+    valid = torch.rand(2, 200, generator=g) > 0.3
+    sim, idx = knn2(q, r, valid, chunk=64)
+    full = (q @ r.transpose(1, 2)).masked_fill(~valid[:, None], -2)
+    expected = full.topk(2, dim=-1)
+    torch.testing.assert_close(sim, expected.values)
+    assert torch.equal(idx, expected.indices)
+    assert valid.gather(1, idx[..., 0]).all()
+
+
+def test_ratio_weight_is_one_minus_squared_distance_ratio():
+    sim = torch.tensor([[0.9, 0.5]])
+    d1, d2 = 2 * (1 - 0.9), 2 * (1 - 0.5)
+    torch.testing.assert_close(ratio_weight(sim), torch.tensor([1 - d1 / d2]))
+
+
+def test_correspondences_take_the_best_of_each_direction_and_skip_holes():
+    g = torch.Generator().manual_seed(1)
+    f0 = torch.randn(1, 16, 12, 12, generator=g)
+    f1 = f0 + 0.01 * torch.randn(1, 16, 12, 12, generator=g)  # the same scene, nearly
+    valid0 = torch.ones(1, 12, 12, dtype=torch.bool)
+    valid1 = valid0.clone()
+    valid0[0, :3] = False
+    i0, i1, w = correspondences(f0, f1, valid0, valid1, top=20)
+    assert i0.shape == i1.shape == w.shape == (1, 40)
+    assert (i0 == i1).float().mean() > 0.95  # identical features match themselves
+    assert valid0.reshape(1, -1).gather(1, i0).all() or (w[~valid0.reshape(1, -1).gather(1, i0)] == 0).all()
+
+
+def test_procrustes_recovers_a_pose_exactly_from_clean_matches():
+    g = torch.Generator().manual_seed(2)
+    Rt = random_pose(4, g)
+    p = torch.randn(4, 50, 3, generator=g, dtype=torch.float64)
+    q = transform(Rt, p)
+    w = torch.rand(4, 50, generator=g, dtype=torch.float64) + 0.1
+    torch.testing.assert_close(weighted_procrustes(p, q, w), Rt, rtol=1e-10, atol=1e-10)
+    R = weighted_procrustes(p, q, w)[:, :, :3]
+    torch.testing.assert_close(torch.det(R), torch.ones(4, dtype=torch.float64))
+
+
+def test_randomized_procrustes_is_robust_to_outliers():
+    g = torch.Generator().manual_seed(3)
+    Rt = random_pose(2, g)
+    p = torch.randn(2, 400, 3, generator=g, dtype=torch.float64)
+    q = transform(Rt, p)
+    q[:, :40] = torch.randn(2, 40, 3, generator=g, dtype=torch.float64) * 3  # 10% outliers
+    w = torch.ones(2, 400, dtype=torch.float64)
+    # 100 subsets of 20: some are outlier-free, and the scoring over all matches finds one.
+    est = randomized_procrustes(p, q, w, subsets=100, size=20, generator=g)
+    torch.testing.assert_close(est, Rt, rtol=1e-8, atol=1e-8)
+    assert correspondence_loss(est, p[:, 40:], q[:, 40:], w[:, 40:]).max() < 1e-8
+    # 30% outliers that the weights distrust, as the ratio test would.
+    q[:, :120] = torch.randn(2, 120, 3, generator=g, dtype=torch.float64) * 3
+    w[:, :120] = 0.01
+    est = randomized_procrustes(p, q, w, subsets=10, size=80, generator=g)
+    assert rotation_error(est[:, :, :3], Rt[:, :, :3]).max() < 1.0
+
+
+def test_geometry_round_trip():
+    g = torch.Generator().manual_seed(4)
+    K = torch.tensor([[[50.0, 0, 16], [0, 50.0, 12], [0, 0, 1]]], dtype=torch.float64)
+    depth = torch.rand(1, 1, 24, 32, generator=g, dtype=torch.float64) + 1
+    pts = backproject(depth, K)
+    uv, z = project(pts, K)
+    xs = torch.arange(32, dtype=torch.float64) + 0.5
+    torch.testing.assert_close(uv[0, :32, 0], xs)
+    torch.testing.assert_close(z, depth.reshape(1, -1))
+    depth[0, 0, 0, 0] = 0
+    assert backproject(depth, K)[0, 0].abs().sum() == 0  # holes at the origin
+    Rt = random_pose(1, g)
+    torch.testing.assert_close(compose(Rt, invert(Rt)), torch.eye(3, 4, dtype=torch.float64)[None])
+
+
+def test_pose_errors_on_hand_computed_cases():
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
+    R = torch.tensor([[[c, -s, 0], [s, c, 0], [0, 0, 1]]])
+    torch.testing.assert_close(rotation_error(R, torch.eye(3)[None]), torch.tensor([30.0]), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(translation_error(torch.tensor([[0.03, 0.04, 0.0]]), torch.zeros(1, 3)),
+                               torch.tensor([5.0]))
+    out = summary(torch.tensor([1.0, 6.0, 50.0]), torch.tensor([4.0, 12.0, 30.0]))
+    assert out["rotation_acc@5"] == pytest.approx(100 / 3) and out["rotation_median"] == 6.0
+    assert out["translation_acc@25"] == pytest.approx(200 / 3)
+
+
+def test_chamfer_is_zero_for_the_true_pose_and_grows_with_error():
+    g = torch.Generator().manual_seed(5)
+    p0 = torch.randn(1, 100, 3, generator=g)
+    p1 = torch.randn(1, 100, 3, generator=g)
+    Rt = torch.eye(3, 4)[None]
+    assert chamfer(p0, p1, Rt, Rt).item() == 0
+    shifted = Rt.clone()
+    shifted[0, 0, 3] = 0.1
+    assert chamfer(p0, p1, shifted, Rt).item() > 0
+
+
+def test_correspondence_accuracy_and_feature_match_recall():
+    K = torch.tensor([[[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]]])
+    pts = torch.tensor([[[0.0, 0.0, 2.0], [0.1, 0.0, 2.0]]])
+    Rt = torch.eye(3, 4)[None]
+    exact = torch.tensor([[[50.0, 50.0], [55.0, 50.0]]])  # where the points project
+    assert correspondence_accuracy(exact, pts, Rt, K) == {2.0: 100.0, 4.0: 100.0, 10.0: 100.0}
+    off = torch.tensor([[[50.0, 50.0], [58.0, 54.0]]])  # the second match 5 px off
+    assert correspondence_accuracy(off, pts, Rt, K) == {2.0: 50.0, 4.0: 50.0, 10.0: 100.0}
+    p1 = pts.clone()
+    p1[0, 1, 0] += 0.1  # 10 cm off: one inlier of two
+    assert feature_match_recall(pts, p1, Rt) == 100.0
+    assert feature_match_recall(pts, p1, Rt, inlier_ratio=0.6) == 0.0
