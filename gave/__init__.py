@@ -1,7 +1,8 @@
 """gave: GAVE (multi-scale Local Linear Transformation) for RGB-D registration.
 
-This release has the GAVE encoder, its depth preprocessing and the loader of the
-authors' released checkpoints; the UR&R registration pipeline comes next.
+Modules: encoder (GAVE), depth (preprocessing), checkpoint (released weights), urr (UR&R's
+baseline encoders), geometry, correspondence, alignment, render, losses, metrics (the
+UR&R registration layers). Datasets, training and evaluation are not written yet.
 """
 
 from .checkpoint import load_released_encoder
