@@ -2,7 +2,8 @@
 
 Modules: encoder (GAVE), depth (preprocessing), checkpoint (released weights), urr (UR&R's
 baseline encoders), geometry, correspondence, alignment, render, losses, metrics (the
-UR&R registration layers). Datasets, training and evaluation are not written yet.
+UR&R registration layers) and pipeline (one registration step around an encoder).
+Datasets, training and evaluation are not written yet.
 """
 
 from .checkpoint import load_released_encoder

@@ -1,0 +1,50 @@
+"""The registration step end to end on a tiny synthetic pair."""
+
+import torch
+
+from gave import GAVEEncoder
+from gave.geometry import backproject
+from gave.metrics import rotation_error, translation_error
+from gave.pipeline import Registration
+
+
+def _pair(B=1, H=32, W=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    rgb = torch.rand(B, 3, H, W, generator=g) * 2 - 1
+    depth = 1.5 + 0.5 * torch.rand(B, 1, H, W, generator=g)
+    depth[:, :, :4, :4] = 0
+    K = torch.tensor([[[40.0, 0, W / 2], [0, 40.0, H / 2], [0, 0, 1]]]).expand(B, 3, 3)
+    return rgb, depth, K
+
+
+def test_training_step_gives_finite_losses_and_gradients():
+    torch.manual_seed(0)
+    model = Registration(GAVEEncoder(), top=50).train()
+    rgb, depth, K = _pair()
+    out = model(rgb, depth, rgb, depth, K, generator=torch.Generator().manual_seed(1))
+    assert set(out["losses"]) == {"photometric", "depth", "correspondence"}
+    assert torch.isfinite(out["loss"])
+    out["loss"].backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+
+
+def test_identical_views_register_to_the_identity():
+    torch.manual_seed(0)
+    model = Registration(GAVEEncoder(), top=50).eval()
+    rgb, depth, K = _pair(seed=2)
+    with torch.no_grad():
+        out = model(rgb, depth, rgb, depth, K, generator=torch.Generator().manual_seed(3))
+    eye = torch.eye(3)[None]
+    assert rotation_error(out["Rt"][:, :, :3], eye).max() < 1e-2
+    assert translation_error(out["Rt"][:, :, 3], torch.zeros(1, 3)).max() < 1e-2
+    pts = backproject(depth, K)
+    assert out["idx0"].shape == (1, 100) and (pts.gather(1, out["idx0"][..., None].expand(1, 100, 3))[..., 2] > 0).all()
+
+
+def test_supervised_step_uses_the_true_pose():
+    model = Registration(GAVEEncoder(), top=50).train()
+    rgb, depth, K = _pair()
+    out = model(rgb, depth, rgb, depth, K, Rt_gt=torch.eye(3, 4)[None], supervised=True)
+    out["loss"].backward()
+    assert torch.isfinite(out["loss"])
