@@ -2,6 +2,11 @@
 multi-scale Local Linear Transformations (LLT), each an LLT = identity + a per-pixel
 grouped linear map sliced from a bilateral grid predicted from depth.
 
+Fusions besides "llt": "llt_no_guidance" (grid sliced without the guidance map),
+"affine" (an offset per group), "concat" (RGB-D at the input, no LLT), "none" (visual
+branch only), "mhca" (linear multi-head cross-attention from visual pixels to geometric
+tokens), for the paper's ablations.
+
 Module names follow the authors' released code (inconv, gconv, layer1.., dconv, dlayer1..,
 outconv), so that their checkpoints load by name (gave/checkpoint.py). Defaults are the
 released code's: n_grid=3 depth bins, n_group=16 groups of 4 channels, two scales.
@@ -13,7 +18,7 @@ from torch import nn
 
 from bilateral_slice import bilateral_slice_apply
 
-FUSIONS = ("llt", "llt_no_guidance", "affine", "concat", "none")
+FUSIONS = ("llt", "llt_no_guidance", "affine", "concat", "none", "mhca")
 DILATIONS = (1, 2, 4)
 
 
@@ -39,6 +44,30 @@ def visual_block(ch, dilation):
         nn.Conv2d(ch, ch, 3, padding=dilation, dilation=dilation),
         nn.MaxPool2d(3, stride=1, padding=1),
     )
+
+
+class LinearCrossAttention(nn.Module):
+    """Multi-head cross-attention from visual pixels (queries) to geometric tokens (keys
+    and values) with the linear attention of Katharopoulos et al. (2020): feature map
+    elu(x) + 1, cost linear in the number of pixels and tokens. Returns v + attention."""
+
+    def __init__(self, ch, heads=8):
+        super().__init__()
+        if ch % heads:
+            raise ValueError(f"LinearCrossAttention: heads={heads} must divide {ch} channels")
+        self.heads = heads
+        self.q, self.k, self.v, self.o = (nn.Conv2d(ch, ch, 1) for _ in range(4))
+
+    def forward(self, x, context):
+        B, C, H, W = x.shape
+        split = lambda t: t.flatten(2).reshape(B, self.heads, C // self.heads, -1)  # noqa: E731
+        q = F.elu(split(self.q(x))) + 1  # (B, h, d, HW)
+        k = F.elu(split(self.k(context))) + 1  # (B, h, d, hw)
+        v = split(self.v(context))
+        kv = torch.einsum("bhdn,bhen->bhde", k, v)  # sum over tokens of k v^T
+        norm = torch.einsum("bhdn,bhd->bhn", q, k.sum(-1)).clamp_min(1e-6)
+        out = torch.einsum("bhdn,bhde->bhen", q, kv) / norm[:, :, None]
+        return x + self.o(out.reshape(B, C, H, W))
 
 
 def released_grid_layout(bk, n_grid, n_group, kin, K, kout):
@@ -77,9 +106,10 @@ class GAVEEncoder(nn.Module):
             setattr(self, f"layer{k + 1}", visual_block(feat_dim, DILATIONS[k]))
         self.outconv = ConvBN(feat_dim, out_dim, 1, relu=False)
         self.has_llt = fusion in ("llt", "llt_no_guidance", "affine")
-        if self.has_llt:
-            width = self.n_grid * cg
-            if fusion != "llt_no_guidance":
+        self.has_geometry = self.has_llt or fusion == "mhca"
+        if self.has_geometry:
+            width = self.n_grid * cg if self.has_llt else feat_dim
+            if self.has_llt and fusion != "llt_no_guidance":
                 self.gconv = nn.Sequential(nn.Conv2d(1, 3, 3, padding=1), nn.BatchNorm2d(3, affine=False),
                                            nn.ReLU(), nn.Conv2d(3, 1, 3, padding=1))
             self.dconv = nn.Sequential(
@@ -89,6 +119,10 @@ class GAVEEncoder(nn.Module):
             for k in range(scales):
                 setattr(self, f"dlayer{k + 1}", nn.Sequential(nn.BatchNorm2d(width, affine=False), nn.ReLU(),
                                                               nn.Conv2d(width, width, 1)))
+            if fusion == "mhca":
+                for k in range(scales):
+                    setattr(self, f"attention{k + 1}", LinearCrossAttention(feat_dim))
+        if self.has_llt:
             # Released layout: group g holds visual channels g, g+n_group, ...; its output
             # o goes to channel o*n_group + g. bilateral_slice wants contiguous groups.
             order = torch.arange(feat_dim).reshape(self.kin, n_group).t().reshape(-1)
@@ -118,14 +152,19 @@ class GAVEEncoder(nn.Module):
         if rgb.shape[2] % 8 or rgb.shape[3] % 8:
             raise ValueError(f"GAVEEncoder: H and W must be divisible by 8, got {tuple(rgb.shape[2:])}")
         v = self.inconv(torch.cat([rgb, depth], 1) if self.fusion == "concat" else rgb)
+        if self.has_geometry:
+            b = self.dconv(depth)
         if self.has_llt:
-            guide, b = self.guidance(depth), self.dconv(depth)
+            guide = self.guidance(depth)
         fused = 0
         for k in range(self.scales):
             v = getattr(self, f"layer{k + 1}")(v)
-            if self.has_llt:
+            if self.has_geometry:
                 b = getattr(self, f"dlayer{k + 1}")(b)
+            if self.has_llt:
                 fused = fused + self.llt(v, b, guide)
+            elif self.fusion == "mhca":
+                fused = fused + getattr(self, f"attention{k + 1}")(v, b)
             else:
                 fused = fused + v
         return self.outconv(fused / self.scales)

@@ -185,3 +185,21 @@ def test_checkpoint_with_wrong_shapes_is_refused():
     state["module.encode.dconv.6.weight"] = torch.randn(10, 256, 3, 3)
     with pytest.raises(RuntimeError, match="dconv.6.weight"):
         load_released_encoder({"model": state})
+
+
+def test_linear_cross_attention_matches_its_formula():
+    from gave.encoder import LinearCrossAttention
+
+    torch.manual_seed(4)
+    att = LinearCrossAttention(8, heads=2).double()
+    x, ctx = torch.randn(1, 8, 3, 4, dtype=torch.float64), torch.randn(1, 8, 2, 2, dtype=torch.float64)
+    phi = lambda t: F.elu(t) + 1  # noqa: E731
+    q, k, v = (conv(t).reshape(8, -1) for conv, t in ((att.q, x), (att.k, ctx), (att.v, ctx)))
+    out = torch.zeros(8, 12, dtype=torch.float64)
+    for h in range(2):
+        rows = slice(4 * h, 4 * h + 4)
+        for i in range(12):
+            s = phi(q[rows, i]) @ phi(k[rows])  # similarity to each of the 4 tokens
+            out[rows, i] = (v[rows] * s).sum(1) / s.sum()
+    expected = x + att.o(out.reshape(1, 8, 3, 4))
+    torch.testing.assert_close(att(x, ctx), expected)
