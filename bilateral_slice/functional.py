@@ -7,9 +7,6 @@ from ._backends import resolve_backend
 from ._checks import check_args, normalize_guide
 from .reference import bilateral_slice_apply_reference
 
-_OPS = {"native": lambda: ops.native_forward, "warp": lambda: ops.warp_forward}
-
-
 def bilateral_slice_apply(grid, guide, input, groups=1, has_offset=False, mode="hdrnet",
                           backend="auto"):
     """Slices `grid` with `guide` and applies the per-pixel grouped linear (or affine)
@@ -38,4 +35,5 @@ def bilateral_slice_apply(grid, guide, input, groups=1, has_offset=False, mode="
     name = resolve_backend(backend, input.device, input.dtype)
     if name == "reference":
         return bilateral_slice_apply_reference(grid, guide, input, groups, has_offset, mode)
-    return _OPS[name]()(grid, guide, input, groups, has_offset, mode)
+    op = ops.native_forward if name == "native" else ops.warp_forward
+    return op(grid, guide, input, groups, has_offset, mode)
