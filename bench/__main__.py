@@ -31,7 +31,32 @@ def _parser():
     enc.add_argument("--batch", type=int, default=None, help="default: 8 on CUDA, 2 on the CPU")
     enc.add_argument("--size", type=int, default=128)
     enc.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
+    sw = sub.add_parser("sweep", help="n_grid x n_group sweep of the op and the encoder, with plots")
+    sw.add_argument("--device", default="cpu")
+    sw.add_argument("--quick", action="store_true", help="tiny sizes, a couple of minutes on a CPU")
+    sw.add_argument("--compile-reference", action="store_true")
+    sw.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     return p
+
+
+def run_sweep(args):
+    import torch
+
+    from . import sweep, system
+
+    device = torch.device(args.device)
+    info = system.describe(device)
+    result = sweep.run(device, quick=args.quick, compile_reference=args.compile_reference,
+                       progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True))
+    result["system"] = info
+    stem = f"sweep_{device.type}" + ("_quick" if args.quick else "")
+    markdown = "\n".join([f"# n_grid x n_group sweep ({device.type})", "", system.markdown_header(info),
+                          "", sweep.markdown(result), ""])
+    print(markdown)
+    out = args.out or os.path.join(RESULTS, system.machine_slug(info))
+    _write(out, stem, markdown, result)
+    sweep.plot(result, os.path.join(out, stem + ".png"))
+    print(f"[bench] wrote {os.path.join(out, stem)}.png", file=sys.stderr)
 
 
 def _write(out, stem, markdown, result):
@@ -106,6 +131,8 @@ def main():
         run_op(args)
     elif args.command == "encoder":
         run_encoder(args)
+    elif args.command == "sweep":
+        run_sweep(args)
 
 
 if __name__ == "__main__":

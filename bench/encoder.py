@@ -6,7 +6,7 @@ import torch
 
 from gave import GAVEEncoder
 
-from .measure import cpu_peak_in_subprocess, median_ms, peak_memory
+from .measure import cpu_peaks_in_subprocess, median_ms, peak_memory
 
 BACKENDS = ("native", "reference")
 
@@ -38,13 +38,14 @@ def run(device, B, size, n_grid=3, n_group=16, warmup=2, repeat=5):
     for backend in BACKENDS:
         step = make_step(backend, device, B, size, n_grid, n_group)
         ms = median_ms(step, device, warmup, repeat)
-        if device.type == "cpu":
-            peak = cpu_peak_in_subprocess(["encoder", backend, str(B), str(size), str(n_grid),
-                                           str(n_group)])["peak_bytes"]
-        else:
-            peak = step_peak(backend, device, B, size, n_grid, n_group)
+        peak = step_peak(backend, device, B, size, n_grid, n_group) if device.type == "cuda" else None
         rows.append({"backend": backend, "B": B, "size": size, "n_grid": n_grid,
                      "n_group": n_group, "step_ms": ms, "peak_bytes": peak})
+    if device.type == "cpu":
+        jobs = [{"kind": "encoder", "backend": r["backend"], "B": B, "size": size,
+                 "n_grid": n_grid, "n_group": n_group} for r in rows]
+        for r, peak in zip(rows, cpu_peaks_in_subprocess(jobs)):
+            r["peak_bytes"] = peak
     ref = rows[-1]
     for r in rows:
         r["memory_vs_reference"] = r["peak_bytes"] / ref["peak_bytes"]

@@ -13,16 +13,16 @@ import torch
 MMAP_ENV = "MALLOC_MMAP_THRESHOLD_"
 
 
-def cpu_peak_in_subprocess(module_args):
-    """Runs `python -m bench.memprobe ...` with a fixed mmap threshold, so that every
-    large tensor is mapped and unmapped and the peak RSS is exact, and returns the JSON
-    it prints. Timing stays in this process: there, mapped memory would cost page faults
-    that the ordinary allocator does not."""
+def cpu_peaks_in_subprocess(jobs):
+    """Peak memory (bytes) of each job (see bench/memprobe.py), measured in one child
+    process with a fixed mmap threshold, so that every large tensor is mapped and
+    unmapped and the peak RSS is exact. Timing stays in this process: there, mapped
+    memory would cost page faults that the ordinary allocator does not."""
     import json
     import subprocess
 
     env = dict(os.environ, **{MMAP_ENV: "65536"})
-    out = subprocess.run([sys.executable, "-m", "bench.memprobe", *module_args], env=env,
+    out = subprocess.run([sys.executable, "-m", "bench.memprobe", json.dumps(jobs)], env=env,
                          check=True, capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 

@@ -1,7 +1,8 @@
-"""Child process of the CPU benchmarks: peak memory of one forward+backward.
+"""Child process of the CPU benchmarks: peak memory of forward+backward passes.
 
-python -m bench.memprobe CONFIG PEER                           -> {"peak_bytes": N}
-python -m bench.memprobe encoder BACKEND B SIZE N_GRID N_GROUP -> {"peak_bytes": N}
+python -m bench.memprobe JOBS_JSON  -> prints a JSON list of peak bytes, one per job.
+A job is {"kind": "op", "config": {OpConfig fields}, "peer": label} or
+{"kind": "encoder", "backend": b, "B": n, "size": s, "n_grid": g, "n_group": k}.
 """
 
 import json
@@ -12,16 +13,18 @@ import torch
 from . import configs, op
 
 
-def main():
-    cpu = torch.device("cpu")
-    if sys.argv[1] == "encoder":
+def peak_of(job, device):
+    if job["kind"] == "encoder":
         from . import encoder
 
-        backend, B, size, n_grid, n_group = sys.argv[2], *map(int, sys.argv[3:7])
-        peak = encoder.step_peak(backend, cpu, B, size, n_grid, n_group)
-    else:
-        peak = op.fwd_bwd_peak(configs.configs_for("cpu")[sys.argv[1]], sys.argv[2], cpu)
-    print(json.dumps({"peak_bytes": peak}))
+        return encoder.step_peak(job["backend"], device, job["B"], job["size"], job["n_grid"],
+                                 job["n_group"])
+    return op.fwd_bwd_peak(configs.OpConfig(**job["config"]), job["peer"], device)
+
+
+def main():
+    jobs = json.loads(sys.argv[1])
+    print(json.dumps([peak_of(job, torch.device("cpu")) for job in jobs]))
 
 
 if __name__ == "__main__":

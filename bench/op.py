@@ -8,7 +8,7 @@ import torch
 from bilateral_slice import available_backends, bilateral_slice_apply
 from bilateral_slice.reference import bilateral_slice_apply_reference
 
-from .measure import cpu_peak_in_subprocess, median_ms, peak_memory
+from .measure import cpu_peaks_in_subprocess, median_ms, peak_memory
 
 POOL = 3  # input sets rotated through, so that caches do not flatter
 
@@ -120,23 +120,28 @@ def run_config(cfg, device, dtype=torch.float32, compile_reference=False, warmup
         t_fwd = median_ms(forward, device, warmup, repeat, setup=next_inputs)
         t_bwd = median_ms(backward, device, warmup, repeat, setup=forward_for_backward)
         t_all = median_ms(fwd_bwd, device, warmup, repeat, setup=next_inputs)
-        if not memory:
-            peak = 0
-        elif device.type == "cpu":
-            peak = cpu_peak_in_subprocess([cfg.name, label])["peak_bytes"]
-        else:
+        if device.type == "cuda" and memory:
             arg = next_inputs()
             peak, _ = peak_memory(lambda: fwd_bwd(arg), device)
+        else:
+            peak = None  # measured below, all CPU peers in one child process
         rows.append({
             "config": cfg.name, "backend": label, "first_call_ms": first,
-            "forward_ms": t_fwd, "backward_ms": t_bwd, "fwd_bwd_ms": t_all,
-            "peak_bytes": peak, "extra_bytes": max(peak - out_bytes - grad_bytes, 0),
+            "forward_ms": t_fwd, "backward_ms": t_bwd, "fwd_bwd_ms": t_all, "peak_bytes": peak,
         })
+    if device.type == "cpu" and memory:
+        jobs = [{"kind": "op", "config": vars(cfg), "peer": r["backend"]} for r in rows]
+        for r, peak in zip(rows, cpu_peaks_in_subprocess(jobs)):
+            r["peak_bytes"] = peak
+    for r in rows:
+        r["extra_bytes"] = (max(r["peak_bytes"] - out_bytes - grad_bytes, 0)
+                            if r["peak_bytes"] is not None else None)
     ref = next((r for r in rows if r["backend"] == "reference"), None)
     for r in rows:
         r["speedup_vs_reference"] = ref["fwd_bwd_ms"] / r["fwd_bwd_ms"] if ref else None
         r["extra_vs_reference"] = (r["extra_bytes"] / ref["extra_bytes"]
-                                   if ref and ref["extra_bytes"] else None)
+                                   if ref and ref["extra_bytes"] and r["extra_bytes"] is not None
+                                   else None)
     fwd_b, bwd_b = bytes_moved(cfg, elem)
     for r in rows:
         r["forward_gbps"] = fwd_b / r["forward_ms"] / 1e6
@@ -187,12 +192,16 @@ def markdown(rows, gpu=False):
     for r in rows:
         line = (f"| {r['config']} | {r['backend']} | {r['forward_ms']:.2f} | {r['backward_ms']:.2f} | "
                 f"{r['fwd_bwd_ms']:.2f} | {_x(r['speedup_vs_reference'])} | "
-                f"{r['extra_bytes'] / 2**20:.1f} | {_pct(r['extra_vs_reference'])} | "
+                f"{_mib(r['extra_bytes'])} | {_pct(r['extra_vs_reference'])} | "
                 f"{r['first_call_ms']:.0f} |")
         if gpu:
             line += f" {r['forward_gbps']:.0f} | {r['backward_gbps']:.0f} |"
         lines.append(line)
     return "\n".join(lines)
+
+
+def _mib(v):
+    return "-" if v is None else f"{v / 2**20:.1f}"
 
 
 def _x(v):

@@ -1,12 +1,9 @@
 """Smoke tests of the benchmark code paths (tiny sizes, one repeat): they must run and
 report every available backend; the numbers themselves come from bench/ runs."""
 
-import subprocess
-import sys
-
 import torch
 
-from bench import configs, op
+from bench import configs, measure, op
 from bilateral_slice import available_backends
 
 
@@ -18,8 +15,24 @@ def test_op_benchmark_reports_every_backend():
     assert "| tiny | reference |" in op.markdown(rows)
 
 
-def test_cpu_memory_probe_runs_in_a_child_process():
-    backend = available_backends("cpu")[0]
-    out = subprocess.run([sys.executable, "-m", "bench.memprobe", "hdrnet", backend],
-                         capture_output=True, text=True, check=True)
-    assert '"peak_bytes"' in out.stdout
+def test_cpu_memory_probe_measures_every_job_in_one_child():
+    tiny = configs.OpConfig("tiny", 1, 4, 4, 2, False, "llt", 2, 2, 2, 16, 16)
+    big = configs.OpConfig("big", 1, 4, 4, 2, False, "llt", 2, 4, 4, 512, 512)
+    peaks = measure.cpu_peaks_in_subprocess([{"kind": "op", "config": vars(c), "peer": "reference"}
+                                             for c in (tiny, big)])
+    # The larger image needs more memory: 512x512x4 channels of float32 are 4 MiB a tensor.
+    assert len(peaks) == 2 and peaks[1] > peaks[0] + 8 * 2**20
+
+
+def test_quick_sweep_writes_tables_json_and_plot(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    subprocess.run([sys.executable, "-m", "bench", "sweep", "--quick", "--out", str(tmp_path)],
+                   check=True, capture_output=True, text=True, timeout=600)
+    result = json.loads((tmp_path / "sweep_cpu_quick.json").read_text())
+    assert len(result["encoder"]) == 18 and len(result["op"]) >= 18
+    assert set(result["headline"]) == {"native", "reference"}
+    assert (tmp_path / "sweep_cpu_quick.png").stat().st_size > 10_000
+    assert "n_group 8 vs 16" in (tmp_path / "sweep_cpu_quick.md").read_text()

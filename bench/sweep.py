@@ -1,0 +1,120 @@
+"""The n_grid x n_group sweep: what these hyper-parameters cost in memory and time, at
+op level (every backend) and at model level (the GAVE encoder, fused vs reference
+slicing), with tables, JSON and PNG plots. The paper's supplementary reports, for its
+materialising implementation, +12.8% GPU memory for n_grid 4 over 3 and +42.5% peak
+memory for n_group 8 over 16."""
+
+import torch
+
+from . import encoder, op
+from .configs import OpConfig
+
+N_GRIDS = (2, 3, 4)
+N_GROUPS = (8, 16, 32)
+SIZES = ((128, 128), (240, 320), (480, 640))
+BASE = (3, 16)  # the released defaults, against which the others are relative
+PAPER = {"n_grid 4 vs 3": 12.8, "n_group 8 vs 16": 42.5}
+
+
+def op_config(n_grid, n_group, H, W, B):
+    """The LLT op of GAVE: 64 visual channels, grid at 1/8 resolution."""
+    return OpConfig(f"grid{n_grid}-group{n_group}-{H}x{W}", B, 64, 64, n_group, False, "llt",
+                    n_grid, max(1, H // 8), max(1, W // 8), H, W)
+
+
+def plan(device, quick):
+    if quick:
+        return {"B": 1, "sizes": ((64, 64),), "encoder_size": 64, "warmup": 1, "repeat": 2}
+    return {"B": 8 if device.type == "cuda" else 2, "sizes": SIZES, "encoder_size": 128,
+            "warmup": 3, "repeat": 10}
+
+
+def run(device, quick=False, compile_reference=False, progress=None):
+    p = plan(device, quick)
+    op_rows, enc_rows = [], []
+    for H, W in p["sizes"]:
+        for n_grid in N_GRIDS:
+            for n_group in N_GROUPS:
+                cfg = op_config(n_grid, n_group, H, W, p["B"])
+                if progress:
+                    progress(f"op {cfg.name}")
+                for r in op.run_config(cfg, device, compile_reference=compile_reference,
+                                       warmup=p["warmup"], repeat=p["repeat"]):
+                    op_rows.append(dict(r, n_grid=n_grid, n_group=n_group, H=H, W=W))
+    for n_grid in N_GRIDS:
+        for n_group in N_GROUPS:
+            if progress:
+                progress(f"encoder grid{n_grid}-group{n_group}")
+            enc_rows += encoder.run(device, p["B"], p["encoder_size"], n_grid, n_group,
+                                    warmup=p["warmup"], repeat=p["repeat"])
+    return {"plan": {k: v for k, v in p.items()}, "op": op_rows, "encoder": enc_rows,
+            "headline": headline(enc_rows)}
+
+
+def _rel(rows, key, n_grid, n_group, backend):
+    at = {(r["n_grid"], r["n_group"]): r[key] for r in rows if r["backend"] == backend}
+    return 100.0 * (at[(n_grid, n_group)] / at[BASE] - 1)
+
+
+def headline(enc_rows):
+    """Encoder-level extra peak memory and time of n_grid 4 over 3 and n_group 8 over 16."""
+    out = {}
+    for backend in encoder.BACKENDS:
+        out[backend] = {
+            "n_grid 4 vs 3": {"memory_pct": _rel(enc_rows, "peak_bytes", 4, 16, backend),
+                              "time_pct": _rel(enc_rows, "step_ms", 4, 16, backend)},
+            "n_group 8 vs 16": {"memory_pct": _rel(enc_rows, "peak_bytes", 3, 8, backend),
+                                "time_pct": _rel(enc_rows, "step_ms", 3, 8, backend)},
+        }
+    return out
+
+
+def markdown(result):
+    h = result["headline"]
+    lines = ["## Encoder: relative cost against n_grid=3, n_group=16 (same run)", "",
+             "| change | paper (materialising) | reference memory | fused memory | reference time | fused time |",
+             "|---|---|---|---|---|---|"]
+    for change, paper in PAPER.items():
+        ref, fused = h["reference"][change], h["native"][change]
+        lines.append(f"| {change} | +{paper}% | {ref['memory_pct']:+.1f}% | {fused['memory_pct']:+.1f}% | "
+                     f"{ref['time_pct']:+.1f}% | {fused['time_pct']:+.1f}% |")
+    lines += ["", "## Encoder: forward+backward of both views", "", encoder.markdown(result["encoder"]), "",
+              "## Op", "", "| n_grid | n_group | size | backend | fwd ms | bwd ms | fwd+bwd ms | peak MiB |",
+              "|---|---|---|---|---|---|---|---|"]
+    for r in result["op"]:
+        peak = "-" if r["peak_bytes"] is None else f"{r['peak_bytes'] / 2**20:.1f}"
+        lines.append(f"| {r['n_grid']} | {r['n_group']} | {r['H']}x{r['W']} | {r['backend']} | "
+                     f"{r['forward_ms']:.2f} | {r['backward_ms']:.2f} | {r['fwd_bwd_ms']:.2f} | {peak} |")
+    return "\n".join(lines)
+
+
+def plot(result, path):
+    """Peak memory and time of the encoder against n_group (n_grid = 3) and n_grid
+    (n_group = 16), one line per slicing backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = result["encoder"]
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    for col, (axis_name, values, fixed) in enumerate((("n_group", N_GROUPS, ("n_grid", 3)),
+                                                      ("n_grid", N_GRIDS, ("n_group", 16)))):
+        for row, (key, label, scale) in enumerate((("peak_bytes", "peak memory (MiB)", 2**20),
+                                                   ("step_ms", "forward+backward (ms)", 1))):
+            ax = axes[row][col]
+            for backend in encoder.BACKENDS:
+                pts = sorted((r[axis_name], r[key] / scale) for r in rows
+                             if r["backend"] == backend and r[fixed[0]] == fixed[1])
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o",
+                        label="fused op" if backend == "native" else "reference (materialised)")
+            ax.set_xlabel(f"{axis_name} ({fixed[0]} = {fixed[1]})")
+            ax.set_xticks(values)
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+            ax.legend()
+    p = result["plan"]
+    fig.suptitle(f"GAVE encoder, both views, B={p['B']}, {p['encoder_size']}x{p['encoder_size']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
