@@ -1,6 +1,10 @@
-"""python -m bench op [--device cpu|cuda] [--configs llt,hdrnet] [--compile-reference]
+"""python -m bench op | encoder | sweep [--device cpu|cuda] ...   (see bench/README.md)
 
-Prints a Markdown table and writes it, with the raw numbers as JSON, under
+  op       the op, every backend side by side (--configs llt,hdrnet,llt-camera)
+  encoder  the GAVE encoder, fused against materialised slicing
+  sweep    n_grid x n_group at op and encoder level, with plots (--quick)
+
+Each prints Markdown and writes it, with the raw numbers as JSON, under
 bench/results/<machine>/ (the card or the CPU).
 """
 
