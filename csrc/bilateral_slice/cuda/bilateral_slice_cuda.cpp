@@ -86,14 +86,13 @@ Grads backward_cuda(const at::Tensor& grad_output, const at::Tensor& grid, const
     if (output_mask[0]) {
       using kernel_t = typename KernelType<scalar_t>::type;
       using acc_t = std::conditional_t<std::is_same_v<scalar_t, double>, double, float>;
-      const int64_t n_work = cuda::backward_grid_workspace(s, std::is_same_v<kernel_t, acc_t>);
       const auto acc_dtype = std::is_same_v<acc_t, double> ? at::kDouble : at::kFloat;
-      auto workspace = at::empty({n_work}, input.options().dtype(acc_dtype));
+      auto accum = at::empty({s.B, s.GD, s.GH, s.GW, s.Cg}, input.options().dtype(acc_dtype));
       const cudaError_t err = cuda::backward_grid<kernel_t, acc_t>(
           s, ptr<scalar_t>(guide_c), ptr<scalar_t>(input_c), ptr<scalar_t>(gout_c),
-          mutable_ptr<scalar_t>(grad_grid), n_work ? workspace.mutable_data_ptr<acc_t>() : nullptr,
-          stream);
+          accum.mutable_data_ptr<acc_t>(), stream);
       C10_CUDA_CHECK(err);
+      grad_grid.copy_(accum.permute({0, 4, 1, 2, 3}));  // to (B, Cg, GD, GH, GW) and T
     }
   });
   return {grad_grid, grad_guide, grad_input};

@@ -65,23 +65,40 @@ __device__ __forceinline__ __nv_bfloat16 from_acc<__nv_bfloat16, float>(float v)
   return __float2bfloat16(v);
 }
 
-// VEC consecutive channels of one tap, as accumulators.
-template <int VEC, typename T, typename A>
+// VEC consecutive channels of one tap, as accumulators; from shared memory when
+// STAGED, else through the read-only cache.
+template <int VEC, bool STAGED, typename T, typename A>
 __device__ __forceinline__ void load_channels(const T* p, A* out) {
 #pragma unroll
-  for (int k = 0; k < VEC; ++k) out[k] = to_acc<A>(__ldg(p + k));
+  for (int k = 0; k < VEC; ++k) out[k] = to_acc<A>(STAGED ? p[k] : __ldg(p + k));
 }
 template <>
-__device__ __forceinline__ void load_channels<4, float, float>(const float* p, float* out) {
+__device__ __forceinline__ void load_channels<4, false, float, float>(const float* p, float* out) {
   const float4 v = __ldg(reinterpret_cast<const float4*>(p));
   out[0] = v.x;
   out[1] = v.y;
   out[2] = v.z;
   out[3] = v.w;
 }
+template <>
+__device__ __forceinline__ void load_channels<4, true, float, float>(const float* p, float* out) {
+  const float4 v = *reinterpret_cast<const float4*>(p);
+  out[0] = v.x;
+  out[1] = v.y;
+  out[2] = v.z;
+  out[3] = v.w;
+}
 
-// The eight taps of one pixel: element offsets into the image's channel-last grid,
-// weights, and the weights' derivatives with respect to the guide.
+// The part of an image's channel-last grid that a kernel reads through: either the
+// whole grid in global memory (cells y0 = x0 = 0, ny = GH, nx = GW, cell stride Cg) or
+// the block's window of it staged in shared memory (cell stride Cg + pad, so that
+// threads reading one channel of different cells hit different banks).
+struct Window {
+  int64_t y0, x0, ny, nx, cell_stride;
+};
+
+// The eight taps of one pixel: element offsets into the window, weights, and the
+// weights' derivatives with respect to the guide.
 template <typename A>
 struct PixelTaps {
   int64_t off[8];
@@ -90,18 +107,18 @@ struct PixelTaps {
 };
 
 template <typename A>
-__device__ __forceinline__ PixelTaps<A> pixel_taps(const SliceShape& s, int64_t y, int64_t x,
-                                                    A guide) {
+__device__ __forceinline__ PixelTaps<A> pixel_taps(const SliceShape& s, const Window& win,
+                                                    int64_t y, int64_t x, A guide) {
   const Taps<A> ty = spatial_taps<A>(y, s.H, s.GH);
   const Taps<A> tx = spatial_taps<A>(x, s.W, s.GW);
   const Taps<A> tz = depth_taps<A>(guide, s.GD, s.llt);
   PixelTaps<A> p;
 #pragma unroll
   for (int k = 0; k < 8; ++k) {
-    const int64_t z = (k & 4) ? tz.i1 : tz.i0, yy = (k & 2) ? ty.i1 : ty.i0,
-                  xx = (k & 1) ? tx.i1 : tx.i0;
+    const int64_t z = (k & 4) ? tz.i1 : tz.i0, yy = ((k & 2) ? ty.i1 : ty.i0) - win.y0,
+                  xx = ((k & 1) ? tx.i1 : tx.i0) - win.x0;
     const A wxy = ((k & 2) ? ty.w1 : ty.w0) * ((k & 1) ? tx.w1 : tx.w0);
-    p.off[k] = ((z * s.GH + yy) * s.GW + xx) * s.Cg;
+    p.off[k] = ((z * win.ny + yy) * win.nx + xx) * win.cell_stride;
     p.w[k] = ((k & 4) ? tz.w1 : tz.w0) * wxy;
     p.dw[k] = ((k & 4) ? tz.dw1 : tz.dw0) * wxy;
   }
@@ -113,17 +130,96 @@ dim3 pixel_blocks(const SliceShape& s) {
               static_cast<unsigned int>((s.H + kTileY - 1) / kTileY), static_cast<unsigned int>(s.B));
 }
 
-template <typename T, typename A, int VEC>
+// Shared-memory staging of a block's grid window: most cells a 32x8 pixel block can
+// touch, and whether that fits the budget (else the kernels read global memory).
+constexpr int kCellPad = 4;
+constexpr size_t kStageBudget = 64 * 1024;
+
+struct Staging {
+  int64_t ny, nx;  // window cells (upper bounds over all blocks)
+  bool enabled;
+  size_t bytes(const SliceShape& s, size_t elem) const {  // the cells, then their offsets
+    const size_t cells = size_t(s.GD * ny * nx);
+    return enabled ? cells * (s.Cg + kCellPad) * elem + cells * sizeof(int64_t) + 16 : 0;
+  }
+};
+
+// The widest window of any block along one axis, computed with the kernels' own tap
+// arithmetic (A), so that the allocation and the device agree exactly.
+template <typename A>
+int64_t widest_window(int64_t tile, int64_t size, int64_t cells) {
+  int64_t widest = 1;
+  for (int64_t first = 0; first < size; first += tile) {
+    const int64_t last = std::min(first + tile - 1, size - 1);
+    widest = std::max(widest, spatial_taps<A>(last, size, cells).i1 -
+                                  spatial_taps<A>(first, size, cells).i0 + 1);
+  }
+  return widest;
+}
+
+template <typename A>
+Staging staging_for(const SliceShape& s, size_t elem) {
+  Staging st{widest_window<A>(kTileY, s.H, s.GH), widest_window<A>(kTileX, s.W, s.GW), true};
+  st.enabled = st.bytes(s, elem) <= kStageBudget;
+  return st;
+}
+
+// Copies the block's window into shared memory (all threads take part) and returns it.
+template <typename T, typename A>
+__device__ Window stage_window(const SliceShape& s, const T* __restrict__ grid_b, T* s_grid) {
+  const int64_t x_first = static_cast<int64_t>(blockIdx.x) * kTileX;
+  const int64_t y_first = static_cast<int64_t>(blockIdx.y) * kTileY;
+  const int64_t x_last = min(x_first + kTileX - 1, s.W - 1), y_last = min(y_first + kTileY - 1, s.H - 1);
+  Window w;
+  w.x0 = spatial_taps<A>(x_first, s.W, s.GW).i0;
+  w.y0 = spatial_taps<A>(y_first, s.H, s.GH).i0;
+  w.nx = spatial_taps<A>(x_last, s.W, s.GW).i1 - w.x0 + 1;
+  w.ny = spatial_taps<A>(y_last, s.H, s.GH).i1 - w.y0 + 1;
+  w.cell_stride = s.Cg + kCellPad;
+  const int Cg = static_cast<int>(s.Cg);
+  const int cells = static_cast<int>(s.GD * w.ny * w.nx);
+  const int tid = threadIdx.y * blockDim.x + threadIdx.x, nthreads = blockDim.x * blockDim.y;
+  // Global offset of each window cell, then the copy without per-element division.
+  const size_t table = (size_t(cells) * w.cell_stride * sizeof(T) + 7) / 8 * 8;  // 8-byte aligned
+  int64_t* cell_offset = reinterpret_cast<int64_t*>(reinterpret_cast<unsigned char*>(s_grid) + table);
+  for (int cell = tid; cell < cells; cell += nthreads) {
+    const int cx = cell % static_cast<int>(w.nx), rest = cell / static_cast<int>(w.nx);
+    const int cy = rest % static_cast<int>(w.ny), z = rest / static_cast<int>(w.ny);
+    cell_offset[cell] = ((z * s.GH + w.y0 + cy) * s.GW + w.x0 + cx) * s.Cg;
+  }
+  __syncthreads();
+  int cell = tid / Cg, c = tid - cell * Cg;
+  const int dcell = nthreads / Cg, dc = nthreads - dcell * Cg;
+  while (cell < cells) {
+    s_grid[cell * w.cell_stride + c] = grid_b[cell_offset[cell] + c];
+    cell += dcell;
+    c += dc;
+    if (c >= Cg) {
+      c -= Cg;
+      ++cell;
+    }
+  }
+  __syncthreads();
+  return w;
+}
+
+template <typename T, typename A, int VEC, bool STAGED>
 __global__ void __launch_bounds__(kThreads)
     forward_kernel(const SliceShape s, const T* __restrict__ grid_cl, const T* __restrict__ guide,
                    const T* __restrict__ input, T* __restrict__ out) {
+  extern __shared__ __align__(16) unsigned char smem_raw[];
   const int64_t x = static_cast<int64_t>(blockIdx.x) * kTileX + threadIdx.x;
   const int64_t y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
   const int64_t b = blockIdx.z;
+  const T* grid_b = grid_cl + b * s.GD * s.GH * s.GW * s.Cg;
+  Window win{0, 0, s.GH, s.GW, s.Cg};
+  if (STAGED) {
+    win = stage_window<T, A>(s, grid_b, reinterpret_cast<T*>(smem_raw));
+    grid_b = reinterpret_cast<const T*>(smem_raw);
+  }
   if (x >= s.W || y >= s.H) return;
   const int64_t HW = s.H * s.W, p = y * s.W + x;
-  const PixelTaps<A> t = pixel_taps<A>(s, y, x, to_acc<A>(guide[b * HW + p]));
-  const T* grid_b = grid_cl + b * s.GD * s.GH * s.GW * s.Cg;
+  const PixelTaps<A> t = pixel_taps<A>(s, win, y, x, to_acc<A>(guide[b * HW + p]));
   // Channels run in order c = (g*kout + o)*K + i; the counters follow them.
   const T* v = input + b * s.Cin * HW + p;  // input channel g*kin of the current group
   T* o_ptr = out + b * s.Cout * HW + p;     // output channel g*kout + o
@@ -136,7 +232,7 @@ __global__ void __launch_bounds__(kThreads)
 #pragma unroll
     for (int tap = 0; tap < 8; ++tap) {
       A g[VEC];
-      load_channels<VEC>(grid_b + t.off[tap] + c0, g);
+      load_channels<VEC, STAGED>(grid_b + t.off[tap] + c0, g);
 #pragma unroll
       for (int k = 0; k < VEC; ++k) a[k] += t.w[tap] * g[k];
     }
@@ -157,19 +253,25 @@ __global__ void __launch_bounds__(kThreads)
   }
 }
 
-template <typename T, typename A>
+template <typename T, typename A, bool STAGED>
 __global__ void __launch_bounds__(kThreads)
     backward_pixels_kernel(const SliceShape s, const T* __restrict__ grid_cl,
                            const T* __restrict__ guide, const T* __restrict__ input,
                            const T* __restrict__ grad_out, T* __restrict__ grad_input,
                            T* __restrict__ grad_guide) {
+  extern __shared__ __align__(16) unsigned char smem_raw[];
   const int64_t x = static_cast<int64_t>(blockIdx.x) * kTileX + threadIdx.x;
   const int64_t y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
   const int64_t b = blockIdx.z;
+  const T* grid_b = grid_cl + b * s.GD * s.GH * s.GW * s.Cg;
+  Window win{0, 0, s.GH, s.GW, s.Cg};
+  if (STAGED) {
+    win = stage_window<T, A>(s, grid_b, reinterpret_cast<T*>(smem_raw));
+    grid_b = reinterpret_cast<const T*>(smem_raw);
+  }
   if (x >= s.W || y >= s.H) return;
   const int64_t HW = s.H * s.W, p = y * s.W + x;
-  const PixelTaps<A> t = pixel_taps<A>(s, y, x, to_acc<A>(guide[b * HW + p]));
-  const T* grid_b = grid_cl + b * s.GD * s.GH * s.GW * s.Cg;
+  const PixelTaps<A> t = pixel_taps<A>(s, win, y, x, to_acc<A>(guide[b * HW + p]));
   const T* in = input + b * s.Cin * HW + p;
   const T* go = grad_out + b * s.Cout * HW + p;
   T* gin = grad_input ? grad_input + b * s.Cin * HW + p : nullptr;
@@ -185,7 +287,8 @@ __global__ void __launch_bounds__(kThreads)
         A a = A(0), da = A(0);
 #pragma unroll
         for (int tap = 0; tap < 8; ++tap) {
-          const A val = to_acc<A>(__ldg(grid_b + t.off[tap] + c));
+          A val;
+          load_channels<1, STAGED>(grid_b + t.off[tap] + c, &val);
           a += t.w[tap] * val;
           da += t.dw[tap] * val;
         }
@@ -225,7 +328,8 @@ GridGradLayout grid_grad_layout(const SliceShape& s, size_t acc) {
 }
 
 // One block: cell (gy, gx) = (2*blockIdx.y + py, 2*blockIdx.x + px); blockIdx.z runs over
-// (image, channel chunk). accum (B, Cg, GD, GH, GW) receives += of the 2x2 cells.
+// (image, channel chunk). accum, channel-last (B, GD, GH, GW, Cg), receives += of the
+// 2x2 cells.
 template <typename T, typename A>
 __global__ void __launch_bounds__(kThreads)
     backward_grid_kernel(const SliceShape s, const GridGradLayout l, const int px, const int py,
@@ -317,25 +421,20 @@ __global__ void __launch_bounds__(kThreads)
     }
   }
   __syncthreads();
-  // Fixed-order sum over the parts, added into the four cells.
-  for (int64_t k = threadIdx.x; k < 4 * s.GD * n_ch; k += blockDim.x) {
-    const int64_t ch = k % n_ch, rest = k / n_ch, z = rest % s.GD, slot = rest / s.GD;
+  // Fixed-order sum over the parts, added into the four cells. The accumulator is
+  // channel-last, so consecutive threads add into consecutive addresses.
+  const int per_slot = static_cast<int>(s.GD) * n_ch;
+  for (int k = threadIdx.x; k < 4 * per_slot; k += blockDim.x) {
+    const int slot = k / per_slot, rest = k - slot * per_slot;
+    const int z = rest / n_ch, ch = rest - z * n_ch;
     const int64_t cy = gy + slot / 2, cx = gx + slot % 2;
     if (cy >= s.GH || cx >= s.GW) continue;
     A sum = A(0);
     for (int pt = 0; pt < l.parts; ++pt) sum += s_acc[((pt * 4 + slot) * s.GD + z) * CC + ch];
-    accum[(((b * s.Cg + c_begin + ch) * s.GD + z) * s.GH + cy) * s.GW + cx] += sum;
+    accum[(((b * s.GD + z) * s.GH + cy) * s.GW + cx) * s.Cg + c_begin + ch] += sum;
   }
 }
 
-template <typename T, typename A>
-__global__ void __launch_bounds__(kThreads)
-    convert_kernel(const A* __restrict__ src, int64_t n, T* __restrict__ dst) {
-  const int64_t idx = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
-  if (idx < n) dst[idx] = from_acc<T>(src[idx]);
-}
-
-unsigned int blocks_for(int64_t n) { return static_cast<unsigned int>((n + kThreads - 1) / kThreads); }
 
 }  // namespace
 
@@ -345,10 +444,17 @@ cudaError_t forward(const SliceShape& s, const T* grid_cl, const T* guide, const
   if (s.B * s.H * s.W == 0) return cudaSuccess;
   using A = acc_t<T>;
   const dim3 threads(kTileX, kTileY);
-  if (sizeof(T) == 4 && sizeof(A) == 4 && s.Cg % 4 == 0)
-    forward_kernel<T, A, 4><<<pixel_blocks(s), threads, 0, stream>>>(s, grid_cl, guide, input, out);
-  else
-    forward_kernel<T, A, 1><<<pixel_blocks(s), threads, 0, stream>>>(s, grid_cl, guide, input, out);
+  const Staging st = staging_for<A>(s, sizeof(T));
+  const size_t smem = st.bytes(s, sizeof(T));
+  const bool vec4 = sizeof(T) == 4 && sizeof(A) == 4 && s.Cg % 4 == 0;
+  auto kernel = vec4 ? (st.enabled ? forward_kernel<T, A, 4, true> : forward_kernel<T, A, 4, false>)
+                     : (st.enabled ? forward_kernel<T, A, 1, true> : forward_kernel<T, A, 1, false>);
+  if (smem > 48 * 1024) {
+    const cudaError_t e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                               static_cast<int>(smem));
+    if (e != cudaSuccess) return e;
+  }
+  kernel<<<pixel_blocks(s), threads, smem, stream>>>(s, grid_cl, guide, input, out);
   return cudaGetLastError();
 }
 
@@ -356,21 +462,25 @@ template <typename T>
 cudaError_t backward_pixels(const SliceShape& s, const T* grid_cl, const T* guide, const T* input,
                             const T* grad_out, T* grad_input, T* grad_guide, cudaStream_t stream) {
   if (s.B * s.H * s.W == 0 || (!grad_input && !grad_guide)) return cudaSuccess;
-  backward_pixels_kernel<T, acc_t<T>><<<pixel_blocks(s), dim3(kTileX, kTileY), 0, stream>>>(
-      s, grid_cl, guide, input, grad_out, grad_input, grad_guide);
+  using A = acc_t<T>;
+  const Staging st = staging_for<A>(s, sizeof(T));
+  const size_t smem = st.bytes(s, sizeof(T));
+  auto kernel = st.enabled ? backward_pixels_kernel<T, A, true> : backward_pixels_kernel<T, A, false>;
+  if (smem > 48 * 1024) {
+    const cudaError_t e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                               static_cast<int>(smem));
+    if (e != cudaSuccess) return e;
+  }
+  kernel<<<pixel_blocks(s), dim3(kTileX, kTileY), smem, stream>>>(s, grid_cl, guide, input, grad_out,
+                                                                 grad_input, grad_guide);
   return cudaGetLastError();
-}
-
-int64_t backward_grid_workspace(const SliceShape& s, bool accumulator_is_output) {
-  return accumulator_is_output ? 0 : s.B * s.Cg * s.GD * s.GH * s.GW;
 }
 
 template <typename T, typename A>
 cudaError_t backward_grid(const SliceShape& s, const T* guide, const T* input, const T* grad_out,
-                          T* grad_grid, A* workspace, cudaStream_t stream) {
+                          A* accum, cudaStream_t stream) {
   const int64_t numel = s.B * s.Cg * s.GD * s.GH * s.GW;
   if (numel == 0) return cudaSuccess;
-  A* accum = workspace ? workspace : reinterpret_cast<A*>(grad_grid);
   cudaError_t e = cudaMemsetAsync(accum, 0, numel * sizeof(A), stream);
   if (e != cudaSuccess) return e;
   const GridGradLayout l = grid_grad_layout(s, sizeof(A));
@@ -388,11 +498,7 @@ cudaError_t backward_grid(const SliceShape& s, const T* guide, const T* input, c
                                                                   input, grad_out, accum);
     if ((e = cudaGetLastError()) != cudaSuccess) return e;
   }
-  if (workspace) {
-    convert_kernel<T, A><<<blocks_for(numel), kThreads, 0, stream>>>(workspace, numel, grad_grid);
-    e = cudaGetLastError();
-  }
-  return e;
+  return cudaSuccess;
 }
 
 #define BS_INSTANTIATE(T)                                                                     \
@@ -401,7 +507,7 @@ cudaError_t backward_grid(const SliceShape& s, const T* guide, const T* input, c
   template cudaError_t backward_pixels<T>(const SliceShape&, const T*, const T*, const T*,      \
                                           const T*, T*, T*, cudaStream_t);                    \
   template cudaError_t backward_grid<T, acc_t<T>>(const SliceShape&, const T*, const T*,        \
-                                                  const T*, T*, acc_t<T>*, cudaStream_t);
+                                                  const T*, acc_t<T>*, cudaStream_t);
 BS_INSTANTIATE(float)
 BS_INSTANTIATE(double)
 BS_INSTANTIATE(__half)

@@ -21,14 +21,11 @@ cudaError_t backward_pixels(const SliceShape& s, const T* grid_cl, const T* guid
                             const T* input, const T* grad_out, T* grad_input, T* grad_guide,
                             cudaStream_t stream);
 
-// grad_grid (B, Cg, GD, GH, GW). The kernels accumulate in acc (float, or double for
-// double): when T is not that type, the launcher passes a workspace of
-// backward_grid_workspace() accumulators, otherwise null.
-int64_t backward_grid_workspace(const SliceShape& s, bool accumulator_is_output);
-
+// The grid gradient, accumulated channel-last, (B, GD, GH, GW, Cg), into accum (float,
+// or double for double): the launcher transposes it into grad_grid's layout and dtype.
 template <typename T, typename A>
 cudaError_t backward_grid(const SliceShape& s, const T* guide, const T* input, const T* grad_out,
-                          T* grad_grid, A* workspace, cudaStream_t stream);
+                          A* accum, cudaStream_t stream);
 
 }  // namespace cuda
 }  // namespace bilateral_slice
