@@ -50,17 +50,25 @@ def run_sweep(args):
 
     device = torch.device(args.device)
     info = system.describe(device)
-    result = sweep.run(device, quick=args.quick, compile_reference=args.compile_reference,
-                       progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True))
-    result["system"] = info
     stem = f"sweep_{device.type}" + ("_quick" if args.quick else "")
+    out = args.out or os.path.join(RESULTS, system.machine_slug(info))
+
+    def partial(result):  # what a run cut short leaves behind
+        os.makedirs(out, exist_ok=True)
+        with open(os.path.join(out, stem + "_partial.json"), "w") as f:
+            json.dump(dict(result, system=info), f, indent=2)
+
+    result = sweep.run(device, quick=args.quick, compile_reference=args.compile_reference,
+                       progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True), partial=partial)
+    result["system"] = info
     markdown = "\n".join([f"# n_grid x n_group sweep ({device.type})", "", system.markdown_header(info),
                           "", sweep.markdown(result), ""])
     print(markdown)
-    out = args.out or os.path.join(RESULTS, system.machine_slug(info))
     _write(out, stem, markdown, result)
+    os.remove(os.path.join(out, stem + "_partial.json"))
     sweep.plot(result, os.path.join(out, stem + ".png"))
-    print(f"[bench] wrote {os.path.join(out, stem)}.png", file=sys.stderr)
+    sweep.plot_op(result, os.path.join(out, stem + "_op.png"))
+    print(f"[bench] wrote {os.path.join(out, stem)}.png and {stem}_op.png", file=sys.stderr)
 
 
 def _write(out, stem, markdown, result):

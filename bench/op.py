@@ -54,6 +54,9 @@ def fwd_bwd_peak(cfg, label, device, dtype=torch.float32):
 
 
 def _compiled_reference():
+    # A fresh compile per config: a sweep's many shapes would otherwise pass dynamo's
+    # recompile limit, after which it silently runs the reference eagerly.
+    torch._dynamo.reset()
     compiled = torch.compile(bilateral_slice_apply_reference, dynamic=False)
 
     def run(grid, guide, inp, cfg):
@@ -87,7 +90,7 @@ def run_config(cfg, device, dtype=torch.float32, compile_reference=False, warmup
     elem = torch.empty((), dtype=dtype).element_size()
     out_bytes = cfg.B * cfg.Cout * cfg.H * cfg.W * elem
     grad_bytes = sum(t.numel() * elem for t in pool[0][0])
-    rows = []
+    rows, failed = [], []
     for label, fn in peers(device, compile_reference):
         if progress:
             progress(f"{cfg.name} / {label}")
@@ -116,15 +119,21 @@ def run_config(cfg, device, dtype=torch.float32, compile_reference=False, warmup
             leaves, gout = arg
             fn(*leaves, cfg).backward(gout)
 
-        first = median_ms(lambda a: fwd_bwd(a), device, warmup=0, repeat=1, setup=next_inputs)
-        t_fwd = median_ms(forward, device, warmup, repeat, setup=next_inputs)
-        t_bwd = median_ms(backward, device, warmup, repeat, setup=forward_for_backward)
-        t_all = median_ms(fwd_bwd, device, warmup, repeat, setup=next_inputs)
-        if device.type == "cuda" and memory:
-            arg = next_inputs()
-            peak, _ = peak_memory(lambda: fwd_bwd(arg), device)
-        else:
-            peak = None  # measured below, all CPU peers in one child process
+        try:
+            first = median_ms(lambda a: fwd_bwd(a), device, warmup=0, repeat=1, setup=next_inputs)
+            t_fwd = median_ms(forward, device, warmup, repeat, setup=next_inputs)
+            t_bwd = median_ms(backward, device, warmup, repeat, setup=forward_for_backward)
+            t_all = median_ms(fwd_bwd, device, warmup, repeat, setup=next_inputs)
+            if device.type == "cuda" and memory:
+                arg = next_inputs()
+                peak, _ = peak_memory(lambda: fwd_bwd(arg), device)
+            else:
+                peak = None  # measured below, all CPU peers in one child process
+        except (RuntimeError, MemoryError) as e:  # a peer that cannot run this size is a result too
+            failed.append({"config": cfg.name, "backend": label, "error": str(e).splitlines()[0][:200]})
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            continue
         rows.append({
             "config": cfg.name, "backend": label, "first_call_ms": first,
             "forward_ms": t_fwd, "backward_ms": t_bwd, "fwd_bwd_ms": t_all, "peak_bytes": peak,
@@ -146,7 +155,7 @@ def run_config(cfg, device, dtype=torch.float32, compile_reference=False, warmup
     for r in rows:
         r["forward_gbps"] = fwd_b / r["forward_ms"] / 1e6
         r["backward_gbps"] = bwd_b / r["backward_ms"] / 1e6
-    return rows
+    return rows + failed
 
 
 def measure_ceilings(device):
@@ -190,6 +199,9 @@ def markdown(rows, gpu=False):
         sep += "---|---|"
     lines = [head, sep]
     for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['config']} | {r['backend']} | failed: {r['error']} |")
+            continue
         line = (f"| {r['config']} | {r['backend']} | {r['forward_ms']:.2f} | {r['backward_ms']:.2f} | "
                 f"{r['fwd_bwd_ms']:.2f} | {_x(r['speedup_vs_reference'])} | "
                 f"{_mib(r['extra_bytes'])} | {_pct(r['extra_vs_reference'])} | "

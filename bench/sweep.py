@@ -29,9 +29,15 @@ def plan(device, quick):
             "warmup": 3, "repeat": 10}
 
 
-def run(device, quick=False, compile_reference=False, progress=None):
+def run(device, quick=False, compile_reference=False, progress=None, partial=None):
+    """The sweep; `partial(result_so_far)` after each config, so that a run cut short
+    still leaves its measurements."""
     p = plan(device, quick)
     op_rows, enc_rows = [], []
+
+    def so_far():
+        return {"plan": dict(p), "op": op_rows, "encoder": enc_rows}
+
     for H, W in p["sizes"]:
         for n_grid in N_GRIDS:
             for n_group in N_GROUPS:
@@ -41,14 +47,17 @@ def run(device, quick=False, compile_reference=False, progress=None):
                 for r in op.run_config(cfg, device, compile_reference=compile_reference,
                                        warmup=p["warmup"], repeat=p["repeat"]):
                     op_rows.append(dict(r, n_grid=n_grid, n_group=n_group, H=H, W=W))
+                if partial:
+                    partial(so_far())
     for n_grid in N_GRIDS:
         for n_group in N_GROUPS:
             if progress:
                 progress(f"encoder grid{n_grid}-group{n_group}")
             enc_rows += encoder.run(device, p["B"], p["encoder_size"], n_grid, n_group,
                                     warmup=p["warmup"], repeat=p["repeat"])
-    return {"plan": {k: v for k, v in p.items()}, "op": op_rows, "encoder": enc_rows,
-            "headline": headline(enc_rows)}
+            if partial:
+                partial(so_far())
+    return dict(so_far(), headline=headline(enc_rows))
 
 
 def _rel(rows, key, n_grid, n_group, backend):
@@ -82,6 +91,10 @@ def markdown(result):
               "## Op", "", "| n_grid | n_group | size | backend | fwd ms | bwd ms | fwd+bwd ms | peak MiB |",
               "|---|---|---|---|---|---|---|---|"]
     for r in result["op"]:
+        if "error" in r:
+            lines.append(f"| {r['n_grid']} | {r['n_group']} | {r['H']}x{r['W']} | {r['backend']} | "
+                         f"failed: {r['error']} | | | |")
+            continue
         peak = "-" if r["peak_bytes"] is None else f"{r['peak_bytes'] / 2**20:.1f}"
         lines.append(f"| {r['n_grid']} | {r['n_group']} | {r['H']}x{r['W']} | {r['backend']} | "
                      f"{r['forward_ms']:.2f} | {r['backward_ms']:.2f} | {r['fwd_bwd_ms']:.2f} | {peak} |")
@@ -117,4 +130,41 @@ def plot(result, path):
     fig.suptitle(f"GAVE encoder, both views, B={p['B']}, {p['encoder_size']}x{p['encoder_size']}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_op(result, path):
+    """Op level, one row of panels per image size: peak memory and forward+backward time
+    against n_group (n_grid = 3) and n_grid (n_group = 16), one line per backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in result["op"] if "error" not in r]
+    sizes = sorted({(r["H"], r["W"]) for r in rows})
+    backends = list(dict.fromkeys(r["backend"] for r in rows))
+    fig, axes = plt.subplots(len(sizes), 4, figsize=(16, 3.6 * len(sizes)), squeeze=False)
+    for i, (H, W) in enumerate(sizes):
+        panels = (("n_group", N_GROUPS, ("n_grid", 3)), ("n_grid", N_GRIDS, ("n_group", 16)))
+        for j, ((axis_name, values, fixed), (key, label, scale)) in enumerate(
+                (a, m) for m in (("peak_bytes", "peak MiB", 2**20), ("fwd_bwd_ms", "fwd+bwd ms", 1))
+                for a in panels):
+            ax = axes[i][j]
+            for backend in backends:
+                pts = sorted((r[axis_name], r[key] / scale) for r in rows
+                             if r["backend"] == backend and r[fixed[0]] == fixed[1] and (r["H"], r["W"]) == (H, W)
+                             and r[key] is not None)
+                if pts:
+                    ax.plot([q[0] for q in pts], [q[1] for q in pts], marker="o", label=backend)
+            ax.set_xticks(values)
+            ax.set_xlabel(f"{axis_name} ({fixed[0]} = {fixed[1]})")
+            ax.set_ylabel(label)
+            ax.set_yscale("log")
+            ax.set_title(f"{H}x{W}")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    fig.suptitle(f"bilateral_slice op, B={result['plan']['B']}, 64 channels")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
     plt.close(fig)
