@@ -1,9 +1,10 @@
 """gave: GAVE (multi-scale Local Linear Transformation) for RGB-D registration.
 
 Modules: encoder (GAVE), depth (preprocessing), checkpoint (released weights), urr (UR&R's
-baseline encoders), geometry, correspondence, alignment, render, losses, metrics (the
-UR&R registration layers) and pipeline (one registration step around an encoder).
-Datasets, training and evaluation are not written yet.
+baseline encoders), models (encoders by name), geometry, correspondence, alignment,
+render, losses, metrics (the UR&R registration layers), pipeline (one registration step
+around an encoder), data (datasets), config, train, evaluate, sift (the SIFT baseline)
+and demo (the main job).
 """
 
 from .checkpoint import load_released_encoder

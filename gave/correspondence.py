@@ -12,16 +12,19 @@ def knn2(query, ref, valid_ref=None, chunk=CHUNK):
     by cosine similarity (inputs L2-normalised). Exact, in chunks of queries so that
     128x128 views fit in memory; differentiable through the returned similarities.
     Returns (sim (B, N, 2), idx (B, N, 2)), best first. Invalid references never win."""
-    sims, idxs = [], []
-    for start in range(0, query.shape[1], chunk):
-        s = query[:, start:start + chunk] @ ref.transpose(1, 2)  # (B, n, M)
-        if valid_ref is not None:
-            s = s.masked_fill(~valid_ref[:, None, :], -2.0)
-        with torch.no_grad():
-            idx = s.topk(2, dim=-1).indices
-        sims.append(s.gather(-1, idx))
-        idxs.append(idx)
-    return torch.cat(sims, 1), torch.cat(idxs, 1)
+    B, M = ref.shape[:2]
+    idxs = []
+    with torch.no_grad():
+        # Invalid references get -4, below any cosine; the bias rides in the GEMM.
+        bias = query.new_zeros(B, 1, M) if valid_ref is None else (~valid_ref[:, None, :]).to(query.dtype) * -4.0
+        ref_t = ref.detach().transpose(1, 2)
+        for start in range(0, query.shape[1], chunk):
+            s = torch.baddbmm(bias, query[:, start:start + chunk].detach(), ref_t)  # (B, n, M)
+            idxs.append(s.topk(2, dim=-1).indices)
+    idx = torch.cat(idxs, 1)
+    # The two similarities again, differentiably, from the chosen rows only.
+    picked = ref.gather(1, idx.reshape(B, -1, 1).expand(-1, -1, ref.shape[2])).reshape(*idx.shape, -1)
+    return (query[:, :, None, :] * picked).sum(-1), idx
 
 
 def ratio_weight(sim):

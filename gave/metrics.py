@@ -1,5 +1,6 @@
 """Registration metrics of the paper (UR&R's definitions)."""
 
+import numpy as np
 import torch
 
 from .geometry import transform
@@ -11,9 +12,11 @@ PIXEL_THRESHOLDS = (2.0, 4.0, 10.0)
 
 
 def rotation_error(R_est, R_gt):
-    """Degrees: acos((trace(R_est R_gt^T) - 1) / 2), the cosine clamped to [-1, 1]."""
-    cos = ((R_est @ R_gt.transpose(-1, -2)).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-    return torch.rad2deg(torch.acos(cos.clamp(-1, 1)))
+    """Degrees: the angle of R_est R_gt^T, acos((trace - 1) / 2) clamped to [-1, 1] for
+    rotations, computed in the equal chord form 2 asin(|R_est - R_gt|_F / sqrt(8)),
+    which stays exact near zero (acos of 1 - 1e-8 is already 0.008 degrees)."""
+    chord = (R_est - R_gt).flatten(-2).norm(dim=-1) / 8 ** 0.5
+    return torch.rad2deg(2 * torch.asin(chord.clamp(0, 1)))
 
 
 def translation_error(t_est, t_gt):
@@ -22,8 +25,14 @@ def translation_error(t_est, t_gt):
 
 
 def _nn_sq(a, b):
-    # The exact distance, not the matrix-product shortcut that loses the small ones.
-    return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist").min(-1).values.square()
+    """Squared distance from each point of a (B, N, 3) to its nearest neighbour in b
+    (B, M, 3): exact, by a k-d tree (clouds of 30k points would need a 30k x 30k
+    distance matrix otherwise)."""
+    from scipy.spatial import cKDTree
+
+    out = [cKDTree(y.detach().cpu().double().numpy()).query(x.detach().cpu().double().numpy())[0]
+           for x, y in zip(a, b)]
+    return torch.tensor(np.stack(out), device=a.device).square().to(a.dtype)
 
 
 def chamfer(p0, p1, Rt_est, Rt_gt):

@@ -27,11 +27,17 @@ class Registration(nn.Module):
     def __init__(self, encoder, top=200):
         super().__init__()
         self.encoder, self.top = encoder, top
+        self.amp = False  # bfloat16 autocast of the encoder (set by the trainer, CUDA)
+
+    def features(self, rgb, depth):
+        d = preprocess_depth(depth, rgb)
+        with torch.autocast(rgb.device.type, dtype=torch.bfloat16, enabled=self.amp):
+            f = self.encoder(rgb, d)
+        return f.float()
 
     def forward(self, rgb0, depth0, rgb1, depth1, K, Rt_gt=None, supervised=False, boost=False,
                 generator=None):
-        f0 = self.encoder(rgb0, preprocess_depth(depth0, rgb0))
-        f1 = self.encoder(rgb1, preprocess_depth(depth1, rgb1))
+        f0, f1 = self.features(rgb0, depth0), self.features(rgb1, depth1)
         p0, p1 = backproject(depth0, K), backproject(depth1, K)
         i0, i1, w = correspondences(f0, f1, depth0[:, 0] > 0, depth1[:, 0] > 0, self.top)
         P, Q = _gather(p0, i0), _gather(p1, i1)

@@ -1,0 +1,5 @@
+"""python -m gave: the main job (gave.demo)."""
+
+from .demo import main
+
+main()

@@ -1,0 +1,103 @@
+"""Reading one RGB-D frame from disk, with errors that name the file.
+
+Every reader in gave.data lists its frames as `Frame` records; pixels are read only
+when a pair is loaded."""
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+
+class DataError(ValueError):
+    """A dataset file is missing, unreadable or inconsistent; the message names it."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One RGB-D frame: its files, its camera-to-world pose and colour intrinsics.
+
+    `number` is the frame's position in the original recording (it orders frames and
+    sets the pair spacing); depth_scale converts the stored depth to metres."""
+
+    color: str
+    depth: str
+    pose: np.ndarray  # (4, 4) camera-to-world, metres
+    K: np.ndarray  # (3, 3)
+    number: int
+    depth_scale: float = 1000.0
+    # ScanNet stores colour at a higher resolution than depth: resize it to the depth's.
+    resize_color_to_depth: bool = False
+
+
+def require_file(path):
+    if not os.path.isfile(path):
+        raise DataError(f"missing file: {path}")
+    return path
+
+
+def read_color(path):
+    """(H, W, 3) uint8 RGB."""
+    require_file(path)
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, OSError) as e:
+        raise DataError(f"unreadable colour image {path}: {e}") from e
+
+
+def read_depth(path, scale):
+    """(H, W) float32 metres, 0 where the sensor gave no measurement."""
+    require_file(path)
+    try:
+        with Image.open(path) as im:
+            raw = np.asarray(im)
+    except (UnidentifiedImageError, OSError) as e:
+        raise DataError(f"unreadable depth image {path}: {e}") from e
+    if raw.ndim != 2 or raw.dtype not in (np.uint16, np.int32, np.uint8):
+        raise DataError(f"depth image {path}: expected a single-channel 16-bit PNG, got "
+                        f"dtype {raw.dtype} and shape {raw.shape}")
+    return raw.astype(np.float32) / np.float32(scale)
+
+
+def read_matrix(path, shape):
+    require_file(path)
+    try:
+        m = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as e:
+        raise DataError(f"unreadable matrix in {path}: {e}") from e
+    if m.shape != shape:
+        raise DataError(f"{path}: expected a {shape[0]}x{shape[1]} matrix, got shape {m.shape}")
+    return m
+
+
+def check_rigid(pose, source, tol=1e-3):
+    """A camera-to-world pose must be [R t; 0 0 0 1] with R a rotation."""
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4):
+        raise DataError(f"{source}: a pose must be 4x4, got shape {pose.shape}")
+    R = pose[:3, :3]
+    if (not np.allclose(pose[3], [0, 0, 0, 1], atol=tol)
+            or not np.allclose(R @ R.T, np.eye(3), atol=tol) or np.linalg.det(R) < 0):
+        raise DataError(f"{source}: not a rigid transform (R must be a rotation, last row 0 0 0 1)")
+    return pose
+
+
+def read_pose(path):
+    """4x4 camera-to-world; None when it holds inf or nan (ScanNet's lost-tracking frames)."""
+    pose = read_matrix(path, (4, 4))
+    if not np.isfinite(pose).all():
+        return None
+    return check_rigid(pose, path)
+
+
+def read_intrinsics(path):
+    """A 3x3 K, or the 3x3 block of a 4x4 (ScanNet's intrinsic_color.txt)."""
+    require_file(path)
+    m = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    if m.shape == (4, 4):
+        m = m[:3, :3]
+    if m.shape != (3, 3) or m[0, 0] <= 0 or m[1, 1] <= 0:
+        raise DataError(f"{path}: expected intrinsics as a 3x3 (or 4x4) matrix with positive fx, fy")
+    return m

@@ -1,0 +1,230 @@
+"""Evaluation: python -m gave.evaluate --checkpoint runs/gave/last.pt --baselines identity,sift
+
+Every method (trained checkpoints, the authors' released GAVE checkpoints, and the
+identity, oracle and SIFT + RANSAC baselines) runs on the same pairs; prints the
+paper's Table 1 (pose and Chamfer accuracies and errors) and Table 2 (feature match
+recall, correspondence accuracy) layouts as Markdown and writes them as JSON and CSV."""
+
+import argparse
+import csv
+import json
+import os
+import sys
+
+import torch
+from torch.utils.data import DataLoader, Subset
+from tqdm import tqdm
+
+from . import metrics
+from .checkpoint import load_released_encoder
+from .data import build_dataset
+from .geometry import backproject
+from .pipeline import Registration
+from .sift import ransac_rigid, sift_matches
+from .train import CHECKPOINT_FORMAT, pick_device
+
+BASELINES = ("identity", "oracle", "sift")
+
+
+def load_model(path, backend="auto"):
+    """A Registration model from a gave.train checkpoint or a released GAVE .pkl."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=False) if not path.endswith(".pkl") else None
+    if isinstance(ckpt, dict) and ckpt.get("format") == CHECKPOINT_FORMAT:
+        from .train import model_from_checkpoint
+
+        return model_from_checkpoint(path, backend)[0]
+    return Registration(load_released_encoder(path, backend=backend))
+
+
+def _pixel_centres(idx, W):
+    return torch.stack([(idx % W).float() + 0.5, torch.div(idx, W, rounding_mode="floor").float() + 0.5], -1)
+
+
+class ModelMethod:
+    def __init__(self, model, boost, seed):
+        self.model, self.boost, self.seed = model.eval(), boost, seed
+
+    @torch.no_grad()
+    def __call__(self, b, batch_index):
+        g = torch.Generator().manual_seed(self.seed + batch_index)
+        out = self.model(b["rgb0"], b["depth0"], b["rgb1"], b["depth1"], b["K"], boost=self.boost, generator=g)
+        H, W = b["depth0"].shape[2:]
+        p0, p1 = backproject(b["depth0"], b["K"]), backproject(b["depth1"], b["K"])
+        take = lambda p, i: p.gather(1, i[..., None].expand(*i.shape, 3))  # noqa: E731
+        matches = [(take(p0, out["idx0"])[k], take(p1, out["idx1"])[k], _pixel_centres(out["idx1"][k], W))
+                   for k in range(len(p0))]
+        return out["Rt"], matches
+
+
+def _fixed(kind):
+    def method(b, batch_index):
+        B = b["Rt"].shape[0]
+        Rt = b["Rt"] if kind == "oracle" else torch.eye(3, 4, device=b["Rt"].device).expand(B, 3, 4)
+        return Rt, None
+    return method
+
+
+def _sift(seed):
+    def method(b, batch_index):
+        Rts, matches = [], []
+        for k in range(b["Rt"].shape[0]):
+            p0, p1, uv1 = sift_matches(b["rgb0"][k], b["depth0"][k], b["rgb1"][k], b["depth1"][k], b["K"][k])
+            g = torch.Generator().manual_seed(seed + batch_index * 1000 + k)
+            Rts.append(ransac_rigid(p0, p1, generator=g).to(b["Rt"].device))
+            matches.append((p0, p1, uv1))
+        return torch.stack(Rts), matches
+    return method
+
+
+def evaluate(methods, dataset, device, batch_size=8, progress=True):
+    """{method: flat dict of the paper's metrics} over every pair of `dataset`.
+    methods: {name: callable(batch, batch_index) -> (Rt (B, 3, 4), matches or None)},
+    matches per pair (p0 (M, 3), p1 (M, 3), uv1 (M, 2))."""
+    rows = {name: {"rot": [], "trans": [], "chamfer": [], "corr": [], "fmr": []} for name in methods}
+    loader = DataLoader(dataset, batch_size)
+    bar = tqdm(total=len(dataset) * len(methods), disable=not progress, unit="pair", file=sys.stderr)
+    for bi, batch in enumerate(loader):
+        b = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+        p0, p1 = backproject(b["depth0"], b["K"]).cpu(), backproject(b["depth1"], b["K"]).cpu()
+        v0, v1 = (b["depth0"][:, 0] > 0).flatten(1).cpu(), (b["depth1"][:, 0] > 0).flatten(1).cpu()
+        Rt_gt = b["Rt"].cpu().double()
+        for name, method in methods.items():
+            Rt, matches = method(b, bi)
+            Rt = Rt.cpu().double()
+            r = rows[name]
+            r["rot"].append(metrics.rotation_error(Rt[:, :, :3], Rt_gt[:, :, :3]))
+            r["trans"].append(metrics.translation_error(Rt[:, :, 3], Rt_gt[:, :, 3]))
+            for k in range(len(Rt)):
+                r["chamfer"].append(metrics.chamfer(p0[k][v0[k]][None].double(), p1[k][v1[k]][None].double(),
+                                                    Rt[k:k + 1], Rt_gt[k:k + 1]))
+                if matches is not None:
+                    m0, m1, uv1 = (x.cpu() for x in matches[k])
+                    if len(m0):
+                        r["corr"].append(metrics.correspondence_accuracy(uv1[None], m0[None].double(), Rt_gt[k:k + 1],
+                                                                         b["K"][k:k + 1].cpu().double()))
+                        r["fmr"].append(metrics.feature_match_recall(m0[None].double(), m1[None].double(),
+                                                                     Rt_gt[k:k + 1]))
+                    else:  # no matches at all: none is correct
+                        r["corr"].append({t: 0.0 for t in metrics.PIXEL_THRESHOLDS})
+                        r["fmr"].append(0.0)
+            bar.update(len(Rt))
+    bar.close()
+    out = {}
+    for name, r in rows.items():
+        s = metrics.summary(torch.cat(r["rot"]), torch.cat(r["trans"]), torch.cat(r["chamfer"]))
+        s["pairs"] = len(dataset)
+        if r["fmr"]:
+            s["feature_match_recall"] = sum(r["fmr"]) / len(r["fmr"])
+            for t in metrics.PIXEL_THRESHOLDS:
+                s[f"correspondence_acc@{t:g}px"] = sum(c[t] for c in r["corr"]) / len(r["corr"])
+        out[name] = s
+    return out
+
+
+def _fmt(v):
+    return "-" if v is None else f"{v:.1f}" if abs(v) >= 0.1 or v == 0 else f"{v:.2g}"
+
+
+def table1(results):
+    head = ["method"]
+    keys = []
+    for name, ths, unit in (("rotation", metrics.ROTATION_THRESHOLDS, "°"),
+                            ("translation", metrics.TRANSLATION_THRESHOLDS, "cm"),
+                            ("chamfer", metrics.CHAMFER_THRESHOLDS, "")):
+        head += [f"{name[:5]}. acc@{t:g}{unit}" for t in ths] + [f"{name[:5]}. mean", f"{name[:5]}. median"]
+        keys += [f"{name}_acc@{t:g}" for t in ths] + [f"{name}_mean", f"{name}_median"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for method, s in results.items():
+        lines.append("| " + " | ".join([method] + [_fmt(s.get(k)) for k in keys]) + " |")
+    return "\n".join(lines)
+
+
+def table2(results):
+    keys = ["feature_match_recall"] + [f"correspondence_acc@{t:g}px" for t in metrics.PIXEL_THRESHOLDS]
+    head = ["method", "feature match recall"] + [f"corr. acc@{t:g}px" for t in metrics.PIXEL_THRESHOLDS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for method, s in results.items():
+        if "feature_match_recall" in s:
+            lines.append("| " + " | ".join([method] + [_fmt(s[k]) for k in keys]) + " |")
+    return "\n".join(lines)
+
+
+def markdown(results, title):
+    return "\n".join([f"# {title}", "", "## Pose and Chamfer (the paper's Table 1 layout)", "",
+                      "Accuracies in percent; rotation in degrees, translation in cm, Chamfer x 1e-3.", "",
+                      table1(results), "", "## Correspondences (the paper's Table 2 layout)", "",
+                      "Percent; feature match recall at 5 cm inlier distance and 0.5 inlier ratio.", "",
+                      table2(results), ""])
+
+
+def write(results, out, title):
+    os.makedirs(out, exist_ok=True)
+    md = markdown(results, title)
+    with open(os.path.join(out, "results.md"), "w") as f:
+        f.write(md)
+    with open(os.path.join(out, "results.json"), "w") as f:
+        json.dump(results, f, indent=2)
+    keys = sorted({k for s in results.values() for k in s})
+    with open(os.path.join(out, "results.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method"] + keys)
+        for method, s in results.items():
+            w.writerow([method] + [s.get(k, "") for k in keys])
+    return md
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="python -m gave.evaluate", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", action="append", default=[],
+                   help="a gave.train checkpoint or a released GAVE .pkl; NAME=PATH names its row (repeatable)")
+    p.add_argument("--baselines", default="identity,sift", help=f"comma-separated, from {BASELINES} ('' for none)")
+    p.add_argument("--dataset", default="synthetic")
+    p.add_argument("--root", default=None)
+    p.add_argument("--split", default="test")
+    p.add_argument("--frames", default="0:1", help="fraction range of each sequence, e.g. 0.7:1")
+    p.add_argument("--spacing", type=int, default=20)
+    p.add_argument("--size", type=int, default=128)
+    p.add_argument("--scenes", type=int, default=16, help="synthetic: held-out scenes")
+    p.add_argument("--pairs-per-scene", type=int, default=4)
+    p.add_argument("--limit", type=int, default=None, help="evaluate the first N pairs only")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--boost-alignment", action="store_true", help="100 subsets of 20 (the paper's boost)")
+    p.add_argument("--backend", default="auto", help="bilateral_slice backend of GAVE's LLT layers")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="results/eval")
+    return p
+
+
+def main(argv=None):
+    args = _parser().parse_args(argv)
+    device = pick_device(args.device)
+    baselines = [b for b in args.baselines.split(",") if b]
+    unknown = [b for b in baselines if b not in BASELINES]
+    if unknown:
+        raise SystemExit(f"--baselines: unknown {unknown}; choose from {BASELINES}")
+    if not args.checkpoint and not baselines:
+        raise SystemExit("nothing to evaluate: give --checkpoint and/or --baselines")
+    dataset = build_dataset(args.dataset, args.root, args.split, args.size, args.spacing, args.frames,
+                            args.scenes, args.pairs_per_scene, args.seed)
+    if args.limit:
+        dataset = Subset(dataset, range(min(args.limit, len(dataset))))
+    methods = {}
+    for spec in args.checkpoint:
+        name, _, path = spec.rpartition("=")
+        if not os.path.isfile(path):
+            raise SystemExit(f"--checkpoint: no file {path}")
+        methods[name or os.path.basename(os.path.dirname(os.path.abspath(path))) or path] = ModelMethod(
+            load_model(path, args.backend).to(device), args.boost_alignment, args.seed)
+    for b in baselines:
+        methods[b] = _sift(args.seed) if b == "sift" else _fixed(b)
+    results = evaluate(methods, dataset, device, args.batch_size)
+    title = (f"Evaluation on {args.dataset} ({args.split}, {len(dataset)} pairs, {args.size}x{args.size}"
+             f"{', boosted alignment' if args.boost_alignment else ''})")
+    print(write(results, args.out, title))
+    print(f"wrote {args.out}/results.md, results.json, results.csv", file=sys.stderr)
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,101 @@
+"""gave.evaluate: the oracle scores zero error, the identity's error is the true motion,
+SIFT + RANSAC recovers poses, and the CLI writes the paper's tables."""
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from gave import evaluate
+from gave.data import SyntheticPairs
+from gave.sift import ransac_rigid, sift_matches
+from gave.metrics import rotation_error
+
+pytest.importorskip("cv2", reason="the SIFT baseline needs opencv-python-headless")
+
+
+def _random_pose(g):
+    q = torch.randn(4, generator=g, dtype=torch.float64)
+    q = q / q.norm()
+    w, x, y, z = q
+    R = torch.tensor([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return torch.cat([R, torch.randn(3, 1, generator=g, dtype=torch.float64)], 1).float()
+
+
+def test_oracle_scores_zero_and_identity_scores_the_true_motion():
+    ds = SyntheticPairs(2, 2, 32, seed=1, split="test")
+    res = evaluate.evaluate({"oracle": evaluate._fixed("oracle"), "identity": evaluate._fixed("identity")},
+                            ds, torch.device("cpu"), batch_size=3, progress=False)
+    o = res["oracle"]
+    assert o["rotation_mean"] == 0 and o["translation_mean"] == 0 and o["chamfer_mean"] == 0
+    assert o["rotation_acc@5"] == o["translation_acc@5"] == o["chamfer_acc@1"] == 100
+    angles = [rotation_error(ds[i]["Rt"][None, :, :3], torch.eye(3)[None]).item() for i in range(len(ds))]
+    assert res["identity"]["rotation_mean"] == pytest.approx(np.mean(angles), rel=1e-5)
+    assert res["identity"]["pairs"] == 4
+
+
+def test_ransac_recovers_a_pose_despite_outliers():
+    g = torch.Generator().manual_seed(0)
+    Rt = _random_pose(g)
+    p0 = torch.randn(200, 3, generator=g)
+    p1 = p0 @ Rt[:, :3].T + Rt[:, 3]
+    p1[:80] = torch.randn(80, 3, generator=g) * 3  # 40% outliers
+    est = ransac_rigid(p0, p1, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(est, Rt, atol=1e-4, rtol=0)
+    assert torch.equal(ransac_rigid(p0[:2], p1[:2]), torch.eye(3, 4))  # too few matches
+
+
+def test_sift_on_synthetic_pairs_beats_the_identity():
+    ds = SyntheticPairs(4, 2, 128, seed=2)
+    errors, motions = [], []
+    for i in range(len(ds)):
+        item = ds[i]
+        p0, p1, uv1 = sift_matches(item["rgb0"], item["depth0"], item["rgb1"], item["depth1"], item["K"])
+        assert p0.shape == p1.shape and uv1.shape == (len(p0), 2)
+        est = ransac_rigid(p0, p1, generator=torch.Generator().manual_seed(0))
+        errors.append(rotation_error(est[None, :, :3], item["Rt"][None, :, :3]).item())
+        motions.append(rotation_error(item["Rt"][None, :, :3], torch.eye(3)[None]).item())
+    # Low-texture views give SIFT few matches; over eight pairs it still beats no motion.
+    assert np.median(errors) < np.median(motions) / 3
+
+
+def test_cli_writes_both_tables_as_markdown_json_and_csv(tmp_path):
+    out = str(tmp_path / "eval")
+    evaluate.main(["--baselines", "identity,oracle,sift", "--size", "64", "--scenes", "1", "--pairs-per-scene", "2",
+                   "--device", "cpu", "--out", out])
+    md = open(os.path.join(out, "results.md")).read()
+    assert "Table 1 layout" in md and "Table 2 layout" in md and "| sift |" in md
+    data = json.load(open(os.path.join(out, "results.json")))
+    assert set(data) == {"identity", "oracle", "sift"} and data["oracle"]["rotation_mean"] == 0
+    assert "feature_match_recall" in data["sift"] and "feature_match_recall" not in data["identity"]
+    header = open(os.path.join(out, "results.csv")).readline().strip().split(",")
+    assert header[0] == "method" and "rotation_median" in header
+
+
+def test_cli_evaluates_a_trained_checkpoint(tmp_path):
+    from gave.config import TrainConfig
+    from gave.train import LAST, train
+
+    run = str(tmp_path / "run")
+    train(TrainConfig(size=32, scenes=1, pairs_per_scene=2, batch_size=2, steps=1, device="cpu", out=run),
+          progress=False)
+    res = evaluate.main(["--checkpoint", f"mine={os.path.join(run, LAST)}", "--baselines", "", "--size", "32",
+                         "--scenes", "1", "--pairs-per-scene", "2", "--device", "cpu", "--boost-alignment",
+                         "--out", str(tmp_path / "eval")])
+    assert set(res) == {"mine"} and math.isfinite(res["mine"]["rotation_mean"])
+    assert 0 <= res["mine"]["correspondence_acc@10px"] <= 100
+
+
+def test_cli_evaluates_a_released_checkpoint(tmp_path):
+    from tests.test_gave import _released_state
+
+    path = tmp_path / "GAVE_scannet.pkl"
+    torch.save({"model": _released_state()}, path)
+    res = evaluate.main(["--checkpoint", f"released={path}", "--baselines", "", "--size", "32", "--scenes", "1",
+                         "--pairs-per-scene", "2", "--device", "cpu", "--out", str(tmp_path / "eval")])
+    assert set(res) == {"released"} and res["released"]["pairs"] == 2

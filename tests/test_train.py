@@ -1,0 +1,161 @@
+"""gave.train: exact resume, atomic checkpoints, Ctrl-C, config files and overrides,
+model choices, supervised mode, and two gloo processes ending with identical weights."""
+
+import csv
+import os
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+import gave.train as train_mod
+from gave.config import TrainConfig, add_arguments, from_args
+from gave.train import LAST, load_checkpoint, save_atomic, train
+
+TINY = dict(dataset="synthetic", size=32, scenes=2, pairs_per_scene=4, batch_size=2, device="cpu",
+            log_every=1, checkpoint_every=2)
+
+
+def _losses(out):
+    with open(os.path.join(out, "log.csv")) as f:
+        return {int(r["step"]): float(r["loss"]) for r in csv.DictReader(f)}
+
+
+def test_resume_continues_exactly(tmp_path):
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    # 8 pairs, batch 2: 4 steps per epoch, so step 5 starts the second epoch
+    train(TrainConfig(**TINY, steps=5, out=a), progress=False)
+    train(TrainConfig(**TINY, steps=3, out=b), progress=False)
+    assert load_checkpoint(os.path.join(b, LAST))["step"] == 3
+    train(TrainConfig(**TINY, steps=5, out=b, resume=True), progress=False)
+    full, resumed = _losses(a), _losses(b)
+    assert set(resumed) == {1, 2, 3, 4, 5}
+    for step in (4, 5):
+        assert resumed[step] == full[step], f"step {step}: {resumed[step]} != {full[step]}"
+    wa = load_checkpoint(os.path.join(a, LAST))["model"]
+    wb = load_checkpoint(os.path.join(b, LAST))["model"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_checkpoint_holds_model_optimiser_step_and_config(tmp_path):
+    out = str(tmp_path / "run")
+    train(TrainConfig(**TINY, steps=2, out=out, fusion="affine"), progress=False)
+    ckpt = load_checkpoint(os.path.join(out, LAST))
+    assert ckpt["step"] == 2 and ckpt["config"]["fusion"] == "affine"
+    assert ckpt["optimizer"]["state"] and ckpt["model"]
+    model, config = train_mod.model_from_checkpoint(os.path.join(out, LAST))
+    assert config.fusion == "affine" and model.encoder.fusion == "affine"
+    assert os.listdir(out).count(LAST) == 1 and not [f for f in os.listdir(out) if ".tmp" in f]
+
+
+def test_save_atomic_keeps_the_old_checkpoint_when_writing_fails(tmp_path, monkeypatch):
+    path = str(tmp_path / "ckpt.pt")
+    save_atomic({"step": 1}, path)
+
+    def broken_save(obj, f):
+        f.write(b"half a checkpoint")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", broken_save)
+    with pytest.raises(OSError, match="disk full"):
+        save_atomic({"step": 2}, path)
+    monkeypatch.undo()
+    assert torch.load(path)["step"] == 1
+
+
+def test_ctrl_c_leaves_a_usable_checkpoint(tmp_path, monkeypatch):
+    out = str(tmp_path / "run")
+    calls = {"n": 0}
+    real = train_mod._to
+
+    def interrupt_third_batch(batch, device):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(batch, device)
+
+    monkeypatch.setattr(train_mod, "_to", interrupt_third_batch)
+    with pytest.raises(KeyboardInterrupt):
+        train(TrainConfig(**dict(TINY, checkpoint_every=100), steps=10, out=out), progress=False)
+    monkeypatch.undo()
+    ckpt = load_checkpoint(os.path.join(out, LAST))
+    assert ckpt["step"] == 2
+    train(TrainConfig(**TINY, steps=3, out=out, resume=True), progress=False)
+    assert load_checkpoint(os.path.join(out, LAST))["step"] == 3
+
+
+def test_config_file_then_flags(tmp_path):
+    parser = add_arguments(__import__("argparse").ArgumentParser())
+    yaml_file = tmp_path / "c.yaml"
+    yaml_file.write_text("fusion: concat\nlr: 0.001\nbatch_size: 4\n")
+    config = from_args(parser.parse_args(["--config", str(yaml_file), "--batch-size", "2", "--amp"]))
+    assert (config.fusion, config.lr, config.batch_size, config.amp) == ("concat", 0.001, 2, True)
+    assert config.eps == 1e-4 and config.weight_decay == 1e-6 and config.batch_size == 2
+    toml_file = tmp_path / "c.toml"
+    toml_file.write_text('model = "urr-rgbd"\nsteps = 7\n')
+    config = from_args(parser.parse_args(["--config", str(toml_file)]))
+    assert (config.model, config.steps) == ("urr-rgbd", 7)
+    (tmp_path / "bad.yaml").write_text("learning_rate: 0.1\n")
+    with pytest.raises(ValueError, match="unknown option 'learning_rate'"):
+        from_args(parser.parse_args(["--config", str(tmp_path / "bad.yaml")]))
+    (tmp_path / "bad2.yaml").write_text("steps: many\n")
+    with pytest.raises(ValueError, match="'steps' must be int"):
+        from_args(parser.parse_args(["--config", str(tmp_path / "bad2.yaml")]))
+
+
+def test_paper_defaults():
+    c = TrainConfig()
+    assert (c.lr, c.eps, c.weight_decay, c.batch_size, c.size) == (1e-4, 1e-4, 1e-6, 8, 128)
+
+
+@pytest.mark.parametrize("model,supervised", [("urr-rgb", False), ("urr-rgbd", False), ("gave", True)])
+def test_models_and_supervised_mode_train(tmp_path, model, supervised):
+    out = str(tmp_path / model)
+    train(TrainConfig(**TINY, steps=2, out=out, model=model, supervised=supervised), progress=False)
+    losses = _losses(out)
+    assert len(losses) == 2 and all(torch.isfinite(torch.tensor(v)) for v in losses.values())
+
+
+def test_amp_needs_cuda(tmp_path):
+    with pytest.raises(ValueError, match="--amp needs a CUDA device"):
+        train(TrainConfig(**TINY, steps=1, out=str(tmp_path), amp=True), progress=False)
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank, world, port, out, result_dir):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
+                      LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    model = train(TrainConfig(**TINY, steps=3, out=out), progress=False)
+    torch.save(model.state_dict(), os.path.join(result_dir, f"rank{rank}.pt"))
+    torch.distributed.destroy_process_group()
+
+
+def test_two_gloo_processes_end_with_identical_weights(tmp_path):
+    out, results = str(tmp_path / "run"), str(tmp_path)
+    mp.spawn(_ddp_worker, args=(2, _free_port(), out, results), nprocs=2, join=True)
+    w0, w1 = (torch.load(os.path.join(results, f"rank{r}.pt")) for r in (0, 1))
+    assert all(torch.equal(w0[k], w1[k]) for k in w0)
+    start = TrainConfig(**TINY)
+    torch.manual_seed(start.seed)
+    initial = train_mod.build_model(start).state_dict()
+    assert any(not torch.equal(initial[k], w0[k]) for k in w0 if w0[k].is_floating_point())  # it trained
+    assert load_checkpoint(os.path.join(out, LAST))["step"] == 3  # rank 0 wrote the checkpoint
+
+
+def test_shipped_configs_parse():
+    import argparse
+    import glob
+
+    parser = add_arguments(argparse.ArgumentParser())
+    files = glob.glob(os.path.join(os.path.dirname(__file__), "..", "configs", "*"))
+    assert files
+    for f in files:
+        config = from_args(parser.parse_args(["--config", f]))
+        assert config.model == "gave" and config.steps > 0
