@@ -76,8 +76,9 @@ def _sift(seed):
     return method
 
 
-def evaluate(methods, dataset, device, batch_size=8, progress=True):
-    """{method: flat dict of the paper's metrics} over every pair of `dataset`.
+def evaluate(methods, dataset, device, batch_size=8, progress=True, per_pair=False):
+    """{method: flat dict of the paper's metrics} over every pair of `dataset` (with
+    per_pair, also "per_pair": each pair's rotation, translation and Chamfer errors).
     methods: {name: callable(batch, batch_index) -> (Rt (B, 3, 4), matches or None)},
     matches per pair (p0 (M, 3), p1 (M, 3), uv1 (M, 2))."""
     rows = {name: {"rot": [], "trans": [], "chamfer": [], "corr": [], "fmr": []} for name in methods}
@@ -111,8 +112,12 @@ def evaluate(methods, dataset, device, batch_size=8, progress=True):
     bar.close()
     out = {}
     for name, r in rows.items():
-        s = metrics.summary(torch.cat(r["rot"]), torch.cat(r["trans"]), torch.cat(r["chamfer"]))
+        rot, trans, cham = torch.cat(r["rot"]), torch.cat(r["trans"]), torch.cat(r["chamfer"])
+        s = metrics.summary(rot, trans, cham)
         s["pairs"] = len(dataset)
+        if per_pair:
+            s["per_pair"] = {"rotation": rot.flatten().tolist(), "translation": trans.flatten().tolist(),
+                             "chamfer": cham.flatten().tolist()}
         if r["fmr"]:
             s["feature_match_recall"] = sum(r["fmr"]) / len(r["fmr"])
             for t in metrics.PIXEL_THRESHOLDS:
@@ -164,7 +169,7 @@ def write(results, out, title):
         f.write(md)
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(results, f, indent=2)
-    keys = sorted({k for s in results.values() for k in s})
+    keys = sorted({k for s in results.values() for k in s if k != "per_pair"})
     with open(os.path.join(out, "results.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["method"] + keys)

@@ -65,6 +65,16 @@ def load_checkpoint(path, map_location="cpu"):
     return ckpt
 
 
+def export_weights(checkpoint_path, path, dtype=torch.float16):
+    """A small copy of a training checkpoint for sharing: the model's weights in `dtype`
+    (float16 halves them), its config and step, no optimiser state. It loads like any
+    checkpoint (model_from_checkpoint, gave.evaluate); weights come back as float32."""
+    ckpt = load_checkpoint(checkpoint_path)
+    model = {k: v.to(dtype) if v.is_floating_point() else v for k, v in ckpt["model"].items()}
+    save_atomic({"format": CHECKPOINT_FORMAT, "model": model, "step": ckpt["step"], "config": ckpt["config"]},
+                path)
+
+
 def model_from_checkpoint(path, backend=None):
     """(Registration model with the checkpoint's weights, its TrainConfig)."""
     ckpt = load_checkpoint(path)

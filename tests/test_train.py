@@ -159,3 +159,18 @@ def test_shipped_configs_parse():
     for f in files:
         config = from_args(parser.parse_args(["--config", f]))
         assert config.model == "gave" and config.steps > 0
+
+
+def test_exported_float16_weights_load_and_give_the_same_features(tmp_path):
+    out = str(tmp_path / "run")
+    train(TrainConfig(**TINY, steps=1, out=out), progress=False)
+    small = str(tmp_path / "small.pt")
+    train_mod.export_weights(os.path.join(out, LAST), small)
+    assert os.path.getsize(small) < 0.6 * os.path.getsize(os.path.join(out, LAST))
+    full, _ = train_mod.model_from_checkpoint(os.path.join(out, LAST))
+    half, _ = train_mod.model_from_checkpoint(small)
+    rgb, depth = torch.rand(1, 3, 32, 32) * 2 - 1, torch.rand(1, 1, 32, 32) + 1
+    with torch.no_grad():
+        a, b = full.eval().features(rgb, depth), half.eval().features(rgb, depth)
+    assert next(half.parameters()).dtype == torch.float32
+    torch.testing.assert_close(b, a, rtol=0, atol=2e-2 * a.abs().max().item())

@@ -1,0 +1,216 @@
+"""The paper's central comparison in miniature: python -m gave.compare
+
+GAVE (fusion "llt") against UR&R (RGB), UR&R (RGB-D, "concat") and the "none" and
+"affine" ablations, each trained unsupervised with the same budget and seeds, evaluated
+by the same code (boosted alignment) on held-out pairs of each dataset, with SIFT +
+RANSAC and the identity pose as rows. Writes per-run records, mean and spread over
+seeds (Markdown + JSON) and CDF plots of rotation and translation errors into --out."""
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+from . import evaluate
+from .config import TrainConfig
+from .data import SHARED_7SCENES, build_dataset
+from .train import LAST, pick_device, train
+
+# key -> (row name, model, fusion)
+METHODS = {"gave": ("GAVE", "gave", "llt"), "urr-rgb": ("UR&R (RGB)", "urr-rgb", "llt"),
+           "urr-rgbd": ("UR&R (RGB-D, concat)", "gave", "concat"), "none": ("GAVE, fusion none", "gave", "none"),
+           "affine": ("GAVE, fusion affine", "gave", "affine")}
+DATASETS = {
+    # name -> (training dataset kwargs, held-out dataset kwargs)
+    "synthetic": (dict(name="synthetic", split="train", scenes=64, pairs_per_scene=8),
+                  dict(name="synthetic", split="test", scenes=16, pairs_per_scene=4)),
+    "7scenes": (dict(name="3dmatch", root=SHARED_7SCENES, frames="0:0.7"),
+                dict(name="3dmatch", root=SHARED_7SCENES, frames="0.7:1")),
+}
+KEYS = ("rotation_mean", "rotation_median", "rotation_acc@5", "rotation_acc@10", "translation_mean",
+        "translation_median", "translation_acc@5", "translation_acc@10", "chamfer_mean", "chamfer_median",
+        "feature_match_recall", "correspondence_acc@4px")
+
+
+def run_one(dataset, method, seed, args, device):
+    _, model, fusion = METHODS[method]
+    train_kw, _ = DATASETS[dataset]
+    out = os.path.join(args.runs, dataset, method, f"seed{seed}")
+    config = TrainConfig(model=model, fusion=fusion, dataset=train_kw["name"], root=train_kw.get("root"),
+                         split=train_kw.get("split", "train"), frames=train_kw.get("frames", "0:1"),
+                         scenes=train_kw.get("scenes", 64), pairs_per_scene=train_kw.get("pairs_per_scene", 8),
+                         size=args.size, batch_size=args.batch_size, steps=args.steps, seed=seed,
+                         device=str(device), amp=args.amp, out=out, log_every=10, checkpoint_every=args.steps)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    start = time.perf_counter()
+    train(config, progress=not args.quiet)
+    wall = time.perf_counter() - start
+    peak = torch.cuda.max_memory_allocated(device) if device.type == "cuda" else None
+    return {"dataset": dataset, "method": METHODS[method][0], "seed": seed, "steps": args.steps, "batch_size": args.batch_size,
+            "size": args.size, "train_wall_s": wall, "peak_bytes": peak, "checkpoint": os.path.join(out, LAST),
+            "config": dataclasses.asdict(config)}
+
+
+def held_out(dataset, args):
+    _, kw = DATASETS[dataset]
+    kw = dict(kw)
+    name = kw.pop("name")
+    data = build_dataset(name, size=args.size, seed=0, **kw)
+    return torch.utils.data.Subset(data, range(min(args.limit, len(data)))) if args.limit else data
+
+
+def aggregate(records):
+    """Mean and standard deviation over seeds of each metric, per (dataset, method)."""
+    out = {}
+    for r in records:
+        out.setdefault((r["dataset"], r["method"]), []).append(r["metrics"])
+    table = {}
+    for (dataset, method), runs in out.items():
+        entry = {"seeds": len(runs)}
+        for k in KEYS:
+            vals = [m[k] for m in runs if k in m]
+            if vals:
+                entry[k] = {"mean": float(np.mean(vals)), "std": float(np.std(vals))}
+        table.setdefault(dataset, {})[method] = entry
+    return table
+
+
+def ordering(table):
+    """Is the paper's ordering (GAVE < UR&R RGB-D < UR&R RGB in mean rotation error) seen?"""
+    verdict = {}
+    for dataset, rows in table.items():
+        names = ("GAVE", "UR&R (RGB-D, concat)", "UR&R (RGB)")
+        if not all(n in rows for n in names):
+            continue
+        errs = [rows[n]["rotation_mean"]["mean"] for n in names]
+        verdict[dataset] = {"rotation_mean": dict(zip(names, errs)), "holds": errs[0] < errs[1] < errs[2],
+                            "gave_vs_urr_rgb_pct": 100 * (errs[0] / errs[2] - 1)}
+    return verdict
+
+
+def markdown(table, verdict, args, device):
+    lines = [f"# GAVE vs UR&R, miniature ({args.steps} steps of batch {args.batch_size} at {args.size}x{args.size}, "
+             f"seeds {args.seeds}, {device})", "",
+             "Mean ± standard deviation over seeds; rotation in degrees, translation in cm, Chamfer x 1e-3, "
+             "accuracies in percent; boosted alignment (100 x 20).", ""]
+    for dataset, rows in table.items():
+        lines += [f"## {dataset}", "", "| method | seeds | " + " | ".join(KEYS) + " |", "|" + "---|" * (len(KEYS) + 2)]
+        for method, e in rows.items():
+            cells = [f"{e[k]['mean']:.2f} ± {e[k]['std']:.2f}" if k in e else "-" for k in KEYS]
+            lines.append(f"| {method} | {e['seeds']} | " + " | ".join(cells) + " |")
+        if dataset in verdict:
+            v = verdict[dataset]
+            lines += ["", f"Paper's ordering GAVE < UR&R (RGB-D) < UR&R (RGB) in mean rotation error: "
+                      f"{'holds' if v['holds'] else 'does not hold'} here "
+                      f"(GAVE {v['gave_vs_urr_rgb_pct']:+.1f}% against UR&R RGB)."]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_cdfs(per_pair, path):
+    """Error CDFs per method (all seeds pooled), rotation and translation, one row per dataset."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    datasets = list(per_pair)
+    fig, axes = plt.subplots(len(datasets), 2, figsize=(11, 4 * len(datasets)), squeeze=False)
+    for i, dataset in enumerate(datasets):
+        for j, (key, label, limit) in enumerate((("rotation", "rotation error (degrees)", 30),
+                                                 ("translation", "translation error (cm)", 60))):
+            ax = axes[i][j]
+            for method, errs in per_pair[dataset].items():
+                e = np.sort(np.asarray(errs[key]))
+                ax.plot(e, np.arange(1, len(e) + 1) / len(e), label=method)
+            ax.set_xlim(0, limit)
+            ax.set_ylim(0, 1)
+            ax.set_xlabel(label)
+            ax.set_ylabel("share of pairs")
+            ax.set_title(dataset)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="python -m gave.compare", description=__doc__.split("\n\n")[0])
+    p.add_argument("--datasets", default="synthetic,7scenes", help=f"from {list(DATASETS)}")
+    p.add_argument("--methods", default=",".join(METHODS), help=f"from {list(METHODS)}")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--size", type=int, default=128)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--amp", action="store_true")
+    p.add_argument("--runs", default="runs/compare", help="checkpoints and training logs")
+    p.add_argument("--out", default="results/comparison", help="tables, JSON and plots")
+    p.add_argument("--limit", type=int, default=None, help="evaluate the first N held-out pairs only")
+    p.add_argument("--quiet", action="store_true", help="no per-run progress bars")
+    return p
+
+
+def main(argv=None):
+    args = _parser().parse_args(argv)
+    datasets = [d for d in args.datasets.split(",") if d]
+    methods = [m for m in args.methods.split(",") if m]
+    bad = [d for d in datasets if d not in DATASETS] + [m for m in methods if m not in METHODS]
+    if bad:
+        raise SystemExit(f"unknown datasets/methods {bad}; datasets {list(DATASETS)}, methods {list(METHODS)}")
+    if "7scenes" in datasets and not os.path.isdir(SHARED_7SCENES):
+        raise SystemExit(f"7scenes: the sequence is not at {SHARED_7SCENES}; pass --datasets synthetic")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    device = pick_device(args.device)
+    os.makedirs(args.out, exist_ok=True)
+    records, per_pair = [], {}
+    total = len(datasets) * len(methods) * len(seeds)
+    for dataset in datasets:
+        test = held_out(dataset, args)
+        per_pair[dataset] = {}
+        for method in methods:
+            pooled = {"rotation": [], "translation": []}
+            for seed in seeds:
+                print(f"[compare] {len(records) + 1}/{total}: {dataset} / {method} / seed {seed}", file=sys.stderr)
+                rec = run_one(dataset, method, seed, args, device)
+                model = evaluate.load_model(rec["checkpoint"]).to(device)
+                res = evaluate.evaluate({"m": evaluate.ModelMethod(model, True, seed)}, test, device,
+                                        progress=False, per_pair=True)["m"]
+                for k in pooled:
+                    pooled[k] += res["per_pair"][k]
+                rec["metrics"] = {k: v for k, v in res.items() if k != "per_pair"}
+                records.append(rec)
+                with open(os.path.join(args.out, "runs.json"), "w") as f:  # after every run: nothing lost
+                    json.dump(records, f, indent=2)
+            per_pair[dataset][METHODS[method][0]] = pooled
+        base = evaluate.evaluate({"SIFT + RANSAC": evaluate._sift(0), "identity": evaluate._fixed("identity")},
+                                 test, device, progress=False, per_pair=True)
+        for name, res in base.items():
+            per_pair[dataset][name] = {k: res["per_pair"][k] for k in ("rotation", "translation")}
+            records.append({"dataset": dataset, "method": name, "seed": None,
+                            "metrics": {k: v for k, v in res.items() if k != "per_pair"}})
+    table = aggregate(records)
+    verdict = ordering(table)
+    md = markdown(table, verdict, args, device)
+    with open(os.path.join(args.out, "comparison.md"), "w") as f:
+        f.write(md)
+    with open(os.path.join(args.out, "comparison.json"), "w") as f:
+        json.dump({"table": table, "ordering": verdict, "args": vars(args), "device": str(device),
+                   "torch": torch.__version__}, f, indent=2)
+    with open(os.path.join(args.out, "runs.json"), "w") as f:
+        json.dump(records, f, indent=2)
+    plot_cdfs(per_pair, os.path.join(args.out, "error_cdfs.png"))
+    print(md)
+    print(f"[compare] wrote {args.out}/comparison.md, comparison.json, runs.json, error_cdfs.png", file=sys.stderr)
+    return table, verdict
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,32 @@
+"""gave.compare: the comparison driver end to end at a toy budget (the real runs and
+their results are under results/comparison/)."""
+
+import json
+import os
+
+import pytest
+
+from gave import compare
+
+pytest.importorskip("cv2", reason="the SIFT baseline row needs opencv-python-headless")
+
+
+def test_toy_comparison_writes_tables_records_and_cdf_plot(tmp_path):
+    out = str(tmp_path / "out")
+    table, verdict = compare.main(["--datasets", "synthetic", "--methods", "gave,urr-rgb,urr-rgbd", "--seeds", "0,1",
+                                   "--steps", "1", "--batch-size", "2", "--size", "32", "--limit", "8", "--device", "cpu",
+                                   "--runs", str(tmp_path / "runs"), "--out", out, "--quiet"])
+    rows = table["synthetic"]
+    assert set(rows) == {"GAVE", "UR&R (RGB)", "UR&R (RGB-D, concat)", "SIFT + RANSAC", "identity"}
+    assert rows["GAVE"]["seeds"] == 2 and rows["identity"]["seeds"] == 1
+    assert isinstance(verdict["synthetic"]["holds"], bool)
+    runs = json.load(open(os.path.join(out, "runs.json")))
+    trained = [r for r in runs if r["seed"] is not None]
+    assert len(trained) == 6 and all(r["steps"] == 1 and r["train_wall_s"] > 0 for r in trained)
+    for name in ("comparison.md", "comparison.json", "error_cdfs.png"):
+        assert os.path.getsize(os.path.join(out, name)) > 0
+
+
+def test_unknown_method_is_refused():
+    with pytest.raises(SystemExit, match="unknown"):
+        compare.main(["--methods", "gave,resnet", "--datasets", "synthetic"])
