@@ -158,7 +158,8 @@ def _parser():
     return p
 
 
-def main(argv=None):
+def run(argv=None):
+    """The command line's work; returns (table, ordering verdict)."""
     args = _parser().parse_args(argv)
     datasets = [d for d in args.datasets.split(",") if d]
     methods = [m for m in args.methods.split(",") if m]
@@ -178,7 +179,8 @@ def main(argv=None):
         for method in methods:
             pooled = {"rotation": [], "translation": []}
             for seed in seeds:
-                print(f"[compare] {len(records) + 1}/{total}: {dataset} / {method} / seed {seed}", file=sys.stderr)
+                done = sum(r["seed"] is not None for r in records)
+                print(f"[compare] {done + 1}/{total}: {dataset} / {method} / seed {seed}", file=sys.stderr)
                 rec = run_one(dataset, method, seed, args, device)
                 model = evaluate.load_model(rec["checkpoint"]).to(device)
                 res = evaluate.evaluate({"m": evaluate.ModelMethod(model, True, seed)}, test, device,
@@ -210,6 +212,10 @@ def main(argv=None):
     print(md)
     print(f"[compare] wrote {args.out}/comparison.md, comparison.json, runs.json, error_cdfs.png", file=sys.stderr)
     return table, verdict
+
+
+def main(argv=None):
+    run(argv)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,10 @@ from . import evaluate
 from .config import TrainConfig
 from .train import LAST, train
 
+# A small GAVE trained on the real 7-Scenes frames (results/comparison-cpu-64px/README.md).
+PRETRAINED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results",
+                          "comparison-cpu-64px", "gave_7scenes_seed0_fp16.pt")
+
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m gave.demo", description=__doc__.split("\n\n")[0])
@@ -24,6 +28,8 @@ def main(argv=None):
     p.add_argument("--eval-scenes", type=int, default=12, help="held-out synthetic scenes")
     p.add_argument("--device", default="auto")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--pretrained", default=PRETRAINED if os.path.isfile(PRETRAINED) else "",
+                   help="also evaluate this checkpoint ('' for none; default: the committed 7-Scenes GAVE)")
     args = p.parse_args(argv)
     run = os.path.join(args.out, "train")
     config = TrainConfig(model="gave", fusion="llt", dataset="synthetic", size=args.size,
@@ -36,7 +42,8 @@ def main(argv=None):
     print("[demo] 2/2 evaluating on held-out synthetic scenes against identity and SIFT + RANSAC",
           file=sys.stderr)
     results_dir = os.path.join(args.out, "eval")
-    evaluate.main(["--checkpoint", f"GAVE={os.path.join(run, LAST)}", "--baselines", "identity,sift",
+    pretrained = ["--checkpoint", f"GAVE (committed, trained on 7-Scenes)={args.pretrained}"] if args.pretrained else []
+    evaluate.run(["--checkpoint", f"GAVE={os.path.join(run, LAST)}", *pretrained, "--baselines", "identity,sift",
                    "--dataset", "synthetic", "--split", "test", "--size", str(args.size),
                    "--scenes", str(args.eval_scenes), "--pairs-per-scene", "4", "--device", args.device,
                    "--seed", str(args.seed), "--out", results_dir])

@@ -201,7 +201,8 @@ def _parser():
     return p
 
 
-def main(argv=None):
+def run(argv=None):
+    """The command line's work; returns {method: metrics}."""
     args = _parser().parse_args(argv)
     device = pick_device(args.device)
     baselines = [b for b in args.baselines.split(",") if b]
@@ -229,6 +230,10 @@ def main(argv=None):
     print(write(results, args.out, title))
     print(f"wrote {args.out}/results.md, results.json, results.csv", file=sys.stderr)
     return results
+
+
+def main(argv=None):
+    run(argv)  # console scripts exit with main()'s return value: keep it None
 
 
 if __name__ == "__main__":

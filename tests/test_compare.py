@@ -13,7 +13,7 @@ pytest.importorskip("cv2", reason="the SIFT baseline row needs opencv-python-hea
 
 def test_toy_comparison_writes_tables_records_and_cdf_plot(tmp_path):
     out = str(tmp_path / "out")
-    table, verdict = compare.main(["--datasets", "synthetic", "--methods", "gave,urr-rgb,urr-rgbd", "--seeds", "0,1",
+    table, verdict = compare.run(["--datasets", "synthetic", "--methods", "gave,urr-rgb,urr-rgbd", "--seeds", "0,1",
                                    "--steps", "1", "--batch-size", "2", "--size", "32", "--limit", "8", "--device", "cpu",
                                    "--runs", str(tmp_path / "runs"), "--out", out, "--quiet"])
     rows = table["synthetic"]
@@ -29,4 +29,4 @@ def test_toy_comparison_writes_tables_records_and_cdf_plot(tmp_path):
 
 def test_unknown_method_is_refused():
     with pytest.raises(SystemExit, match="unknown"):
-        compare.main(["--methods", "gave,resnet", "--datasets", "synthetic"])
+        compare.run(["--methods", "gave,resnet", "--datasets", "synthetic"])

@@ -84,7 +84,7 @@ def test_cli_evaluates_a_trained_checkpoint(tmp_path):
     run = str(tmp_path / "run")
     train(TrainConfig(size=32, scenes=1, pairs_per_scene=2, batch_size=2, steps=1, device="cpu", out=run),
           progress=False)
-    res = evaluate.main(["--checkpoint", f"mine={os.path.join(run, LAST)}", "--baselines", "", "--size", "32",
+    res = evaluate.run(["--checkpoint", f"mine={os.path.join(run, LAST)}", "--baselines", "", "--size", "32",
                          "--scenes", "1", "--pairs-per-scene", "2", "--device", "cpu", "--boost-alignment",
                          "--out", str(tmp_path / "eval")])
     assert set(res) == {"mine"} and math.isfinite(res["mine"]["rotation_mean"])
@@ -96,6 +96,6 @@ def test_cli_evaluates_a_released_checkpoint(tmp_path):
 
     path = tmp_path / "GAVE_scannet.pkl"
     torch.save({"model": _released_state()}, path)
-    res = evaluate.main(["--checkpoint", f"released={path}", "--baselines", "", "--size", "32", "--scenes", "1",
+    res = evaluate.run(["--checkpoint", f"released={path}", "--baselines", "", "--size", "32", "--scenes", "1",
                          "--pairs-per-scene", "2", "--device", "cpu", "--out", str(tmp_path / "eval")])
     assert set(res) == {"released"} and res["released"]["pairs"] == 2
