@@ -192,8 +192,8 @@ def run(argv=None):
                 with open(os.path.join(args.out, "runs.json"), "w") as f:  # after every run: nothing lost
                     json.dump(records, f, indent=2)
             per_pair[dataset][METHODS[method][0]] = pooled
-        base = evaluate.evaluate({"SIFT + RANSAC": evaluate._sift(0), "identity": evaluate._fixed("identity")},
-                                 test, device, progress=False, per_pair=True)
+        baselines = {"SIFT + RANSAC": evaluate.sift_method(0), "identity": evaluate.fixed_pose_method("identity")}
+        base = evaluate.evaluate(baselines, test, device, progress=False, per_pair=True)
         for name, res in base.items():
             per_pair[dataset][name] = {k: res["per_pair"][k] for k in ("rotation", "translation")}
             records.append({"dataset": dataset, "method": name, "seed": None,

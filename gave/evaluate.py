@@ -56,7 +56,8 @@ class ModelMethod:
         return out["Rt"], matches
 
 
-def _fixed(kind):
+def fixed_pose_method(kind):
+    """The "oracle" (the true pose) or "identity" baseline as an evaluate() method."""
     def method(b, batch_index):
         B = b["Rt"].shape[0]
         Rt = b["Rt"] if kind == "oracle" else torch.eye(3, 4, device=b["Rt"].device).expand(B, 3, 4)
@@ -64,7 +65,8 @@ def _fixed(kind):
     return method
 
 
-def _sift(seed):
+def sift_method(seed):
+    """SIFT + RANSAC as an evaluate() method, its RANSAC seeded per pair."""
     def method(b, batch_index):
         Rts, matches = [], []
         for k in range(b["Rt"].shape[0]):
@@ -223,7 +225,7 @@ def run(argv=None):
         methods[name or os.path.basename(os.path.dirname(os.path.abspath(path))) or path] = ModelMethod(
             load_model(path, args.backend).to(device), args.boost_alignment, args.seed)
     for b in baselines:
-        methods[b] = _sift(args.seed) if b == "sift" else _fixed(b)
+        methods[b] = sift_method(args.seed) if b == "sift" else fixed_pose_method(b)
     results = evaluate(methods, dataset, device, args.batch_size)
     title = (f"Evaluation on {args.dataset} ({args.split}, {len(dataset)} pairs, {args.size}x{args.size}"
              f"{', boosted alignment' if args.boost_alignment else ''})")

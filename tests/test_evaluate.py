@@ -29,8 +29,8 @@ def _random_pose(g):
 
 def test_oracle_scores_zero_and_identity_scores_the_true_motion():
     ds = SyntheticPairs(2, 2, 32, seed=1, split="test")
-    res = evaluate.evaluate({"oracle": evaluate._fixed("oracle"), "identity": evaluate._fixed("identity")},
-                            ds, torch.device("cpu"), batch_size=3, progress=False)
+    methods = {"oracle": evaluate.fixed_pose_method("oracle"), "identity": evaluate.fixed_pose_method("identity")}
+    res = evaluate.evaluate(methods, ds, torch.device("cpu"), batch_size=3, progress=False)
     o = res["oracle"]
     assert o["rotation_mean"] == 0 and o["translation_mean"] == 0 and o["chamfer_mean"] == 0
     assert o["rotation_acc@5"] == o["translation_acc@5"] == o["chamfer_acc@1"] == 100

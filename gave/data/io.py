@@ -55,7 +55,7 @@ def read_depth(path, scale):
             raw = np.asarray(im)
     except (UnidentifiedImageError, OSError) as e:
         raise DataError(f"unreadable depth image {path}: {e}") from e
-    if raw.ndim != 2 or raw.dtype not in (np.uint16, np.int32, np.uint8):
+    if raw.ndim != 2 or raw.dtype not in (np.uint16, np.int32):
         raise DataError(f"depth image {path}: expected a single-channel 16-bit PNG, got "
                         f"dtype {raw.dtype} and shape {raw.shape}")
     return raw.astype(np.float32) / np.float32(scale)
@@ -95,7 +95,10 @@ def read_pose(path):
 def read_intrinsics(path):
     """A 3x3 K, or the 3x3 block of a 4x4 (ScanNet's intrinsic_color.txt)."""
     require_file(path)
-    m = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    try:
+        m = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as e:
+        raise DataError(f"unreadable intrinsics in {path}: {e}") from e
     if m.shape == (4, 4):
         m = m[:3, :3]
     if m.shape != (3, 3) or m[0, 0] <= 0 or m[1, 1] <= 0:
