@@ -16,24 +16,23 @@ from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
 from . import metrics
-from .checkpoint import load_released_encoder
+from .checkpoint import load_released_encoder, read_checkpoint
 from .data import build_dataset
 from .geometry import backproject
 from .pipeline import Registration
 from .sift import ransac_rigid, sift_matches
-from .train import CHECKPOINT_FORMAT, pick_device
+from .train import CHECKPOINT_FORMAT, model_from_checkpoint, pick_device
 
 BASELINES = ("identity", "oracle", "sift")
 
 
 def load_model(path, backend="auto"):
-    """A Registration model from a gave.train checkpoint or a released GAVE .pkl."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False) if not path.endswith(".pkl") else None
+    """A Registration model from a gave.train checkpoint or a released GAVE .pkl (read
+    once, with the unpickler that needs no yacs)."""
+    ckpt = read_checkpoint(path)
     if isinstance(ckpt, dict) and ckpt.get("format") == CHECKPOINT_FORMAT:
-        from .train import model_from_checkpoint
-
-        return model_from_checkpoint(path, backend)[0]
-    return Registration(load_released_encoder(path, backend=backend))
+        return model_from_checkpoint(ckpt, backend)[0]
+    return Registration(load_released_encoder(ckpt, backend=backend))
 
 
 def _pixel_centres(idx, W):

@@ -75,9 +75,10 @@ def export_weights(checkpoint_path, path, dtype=torch.float16):
                 path)
 
 
-def model_from_checkpoint(path, backend=None):
-    """(Registration model with the checkpoint's weights, its TrainConfig)."""
-    ckpt = load_checkpoint(path)
+def model_from_checkpoint(path_or_checkpoint, backend=None):
+    """(Registration model with the checkpoint's weights, its TrainConfig), from a path
+    or an already loaded checkpoint dict."""
+    ckpt = load_checkpoint(path_or_checkpoint) if isinstance(path_or_checkpoint, str) else path_or_checkpoint
     config = TrainConfig(**ckpt["config"])
     if backend:
         config.backend = backend
@@ -163,7 +164,7 @@ def train(config, progress=True):
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if config.amp and device.type != "cuda":
         raise ValueError("--amp needs a CUDA device")
-    main = rank == 0
+    is_main = rank == 0
     torch.manual_seed(config.seed)  # the same initial weights on every rank
     model = build_model(config).to(device)
     model.amp = config.amp
@@ -185,13 +186,13 @@ def train(config, progress=True):
         if distributed else model
 
     def checkpoint():
-        if main:
+        if is_main:
             save_atomic({"format": CHECKPOINT_FORMAT, "model": model.state_dict(),
                          "optimizer": optimiser.state_dict(), "step": step,
                          "config": dataclasses.asdict(config)}, last)
 
-    logger = Logger(config.out, config.resume) if main else None
-    bar = tqdm(total=config.steps, initial=step, disable=not (main and progress), unit="step",
+    logger = Logger(config.out, config.resume) if is_main else None
+    bar = tqdm(total=config.steps, initial=step, disable=not (is_main and progress), unit="step",
                dynamic_ncols=True, file=sys.stderr)
     model.train()
     start, done_samples = time.perf_counter(), 0
@@ -212,7 +213,7 @@ def train(config, progress=True):
                 rate = done_samples / (time.perf_counter() - start)
                 bar.update(1)
                 bar.set_postfix(loss=f"{loss.item():.4f}", samples_per_s=f"{rate:.1f}")
-                if main and (step % config.log_every == 0 or step == config.steps or step == 1):
+                if is_main and (step % config.log_every == 0 or step == config.steps or step == 1):
                     row = {"step": step, "loss": loss.item(), "samples_per_s": rate,
                            "elapsed_s": time.perf_counter() - start}
                     row.update({k: v.item() for k, v in out.get("losses", {}).items()})
@@ -229,7 +230,7 @@ def train(config, progress=True):
         checkpoint()
     except KeyboardInterrupt:
         checkpoint()
-        if main:
+        if is_main:
             print(f"\ninterrupted at step {step}: checkpoint saved to {last}; continue with --resume",
                   file=sys.stderr)
         raise
@@ -237,7 +238,7 @@ def train(config, progress=True):
         bar.close()
         if logger:
             logger.close()
-    if main and progress:
+    if is_main and progress:
         print(f"trained {step} steps; checkpoint {last}, logs {os.path.join(config.out, 'log.csv')}",
               file=sys.stderr)
     return model
