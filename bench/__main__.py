@@ -40,6 +40,8 @@ def _parser():
     sw.add_argument("--quick", action="store_true", help="tiny sizes, a couple of minutes on a CPU")
     sw.add_argument("--compile-reference", action="store_true")
     sw.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
+    sw.add_argument("--from-json", default=None, metavar="PATH",
+                    help="only write the tables and plots of a saved sweep (e.g. a _partial.json)")
     return p
 
 
@@ -48,6 +50,13 @@ def run_sweep(args):
 
     from . import sweep, system
 
+    if args.from_json:
+        with open(args.from_json) as f:
+            result = json.load(f)
+        result["headline"] = sweep.headline(result["encoder"])
+        stem = os.path.basename(args.from_json).removesuffix(".json").removesuffix("_partial")
+        _render_sweep(result, args.out or os.path.dirname(os.path.abspath(args.from_json)), stem)
+        return
     device = torch.device(args.device)
     info = system.describe(device)
     stem = f"sweep_{device.type}" + ("_quick" if args.quick else "")
@@ -61,11 +70,17 @@ def run_sweep(args):
     result = sweep.run(device, quick=args.quick, compile_reference=args.compile_reference,
                        progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True), partial=partial)
     result["system"] = info
-    markdown = "\n".join([f"# n_grid x n_group sweep ({device.type})", "", system.markdown_header(info),
-                          "", sweep.markdown(result), ""])
+    _render_sweep(result, out, stem)
+    os.remove(os.path.join(out, stem + "_partial.json"))
+
+
+def _render_sweep(result, out, stem):
+    from . import sweep, system
+
+    markdown = "\n".join([f"# n_grid x n_group sweep ({result['system']['device']})", "",
+                          system.markdown_header(result["system"]), "", sweep.markdown(result), ""])
     print(markdown)
     _write(out, stem, markdown, result)
-    os.remove(os.path.join(out, stem + "_partial.json"))
     sweep.plot(result, os.path.join(out, stem + ".png"))
     sweep.plot_op(result, os.path.join(out, stem + "_op.png"))
     print(f"[bench] wrote {os.path.join(out, stem)}.png and {stem}_op.png", file=sys.stderr)

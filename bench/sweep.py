@@ -25,19 +25,28 @@ def op_config(n_grid, n_group, H, W, B):
 def plan(device, quick):
     if quick:
         return {"B": 1, "sizes": ((64, 64),), "encoder_size": 64, "warmup": 1, "repeat": 2}
-    return {"B": 8 if device.type == "cuda" else 2, "sizes": SIZES, "encoder_size": 128,
-            "warmup": 3, "repeat": 10}
+    if device.type == "cuda":  # 27 op configs, each compiling the reference afresh
+        return {"B": 8, "sizes": SIZES, "encoder_size": 128, "warmup": 2, "repeat": 5}
+    return {"B": 2, "sizes": SIZES, "encoder_size": 128, "warmup": 3, "repeat": 10}
 
 
 def run(device, quick=False, compile_reference=False, progress=None, partial=None):
-    """The sweep; `partial(result_so_far)` after each config, so that a run cut short
-    still leaves its measurements."""
+    """The sweep, the encoder (the headline) first; `partial(result_so_far)` after each
+    config, so that a run cut short still leaves its measurements."""
     p = plan(device, quick)
     op_rows, enc_rows = [], []
 
     def so_far():
-        return {"plan": dict(p), "op": op_rows, "encoder": enc_rows}
+        return {"plan": {**p, "sizes": [list(hw) for hw in p["sizes"]]}, "op": op_rows, "encoder": enc_rows}
 
+    for n_grid in N_GRIDS:
+        for n_group in N_GROUPS:
+            if progress:
+                progress(f"encoder grid{n_grid}-group{n_group}")
+            enc_rows += encoder.run(device, p["B"], p["encoder_size"], n_grid, n_group,
+                                    warmup=p["warmup"], repeat=p["repeat"])
+            if partial:
+                partial(so_far())
     for H, W in p["sizes"]:
         for n_grid in N_GRIDS:
             for n_group in N_GROUPS:
@@ -49,15 +58,16 @@ def run(device, quick=False, compile_reference=False, progress=None, partial=Non
                     op_rows.append(dict(r, n_grid=n_grid, n_group=n_group, H=H, W=W))
                 if partial:
                     partial(so_far())
-    for n_grid in N_GRIDS:
-        for n_group in N_GROUPS:
-            if progress:
-                progress(f"encoder grid{n_grid}-group{n_group}")
-            enc_rows += encoder.run(device, p["B"], p["encoder_size"], n_grid, n_group,
-                                    warmup=p["warmup"], repeat=p["repeat"])
-            if partial:
-                partial(so_far())
     return dict(so_far(), headline=headline(enc_rows))
+
+
+def completeness(result):
+    """How much of the plan a result holds (a partial one, cut short, holds less)."""
+    sizes = {tuple(hw) for hw in result["plan"]["sizes"]}
+    op_done = {(r["n_grid"], r["n_group"], r["H"], r["W"]) for r in result["op"]}
+    enc_done = {(r["n_grid"], r["n_group"]) for r in result["encoder"]}
+    return {"op": len(op_done), "op_planned": len(N_GRIDS) * len(N_GROUPS) * len(sizes),
+            "encoder": len(enc_done), "encoder_planned": len(N_GRIDS) * len(N_GROUPS)}
 
 
 def _rel(rows, key, n_grid, n_group, backend):
@@ -80,7 +90,12 @@ def headline(enc_rows):
 
 def markdown(result):
     h = result["headline"]
-    lines = ["## Encoder: relative cost against n_grid=3, n_group=16 (same run)", "",
+    c = completeness(result)
+    lines = []
+    if c["op"] < c["op_planned"] or c["encoder"] < c["encoder_planned"]:
+        lines += [f"Cut short: {c['encoder']} of {c['encoder_planned']} encoder and {c['op']} of "
+                  f"{c['op_planned']} op configurations measured.", ""]
+    lines += ["## Encoder: relative cost against n_grid=3, n_group=16 (same run)", "",
              "| change | paper (materialising) | reference memory | fused memory | reference time | fused time |",
              "|---|---|---|---|---|---|"]
     for change, paper in PAPER.items():

@@ -18,8 +18,8 @@ import torch
 
 from . import evaluate
 from .config import TrainConfig
-from .data import SHARED_7SCENES, build_dataset
-from .train import LAST, pick_device, train
+from .data import SHARED_7SCENES, InMemory, build_dataset
+from .train import LAST, pick_device, train, training_set
 
 # key -> (row name, model, fusion)
 METHODS = {"gave": ("GAVE", "gave", "llt"), "urr-rgb": ("UR&R (RGB)", "urr-rgb", "llt"),
@@ -37,32 +37,47 @@ KEYS = ("rotation_mean", "rotation_median", "rotation_acc@5", "rotation_acc@10",
         "feature_match_recall", "correspondence_acc@4px")
 
 
-def run_one(dataset, method, seed, args, device):
+def dataset_kwargs(dataset, args):
+    """(training, held-out) dataset kwargs, with the 7-Scenes root from --7scenes-root."""
+    train_kw, test_kw = (dict(kw) for kw in DATASETS[dataset])
+    for kw in (train_kw, test_kw):
+        if "root" in kw:
+            kw["root"] = args.root_7scenes
+    return train_kw, test_kw
+
+
+def train_config(dataset, method, seed, args, device):
     _, model, fusion = METHODS[method]
-    train_kw, _ = DATASETS[dataset]
+    train_kw, _ = dataset_kwargs(dataset, args)
     out = os.path.join(args.runs, dataset, method, f"seed{seed}")
-    config = TrainConfig(model=model, fusion=fusion, dataset=train_kw["name"], root=train_kw.get("root"),
-                         split=train_kw.get("split", "train"), frames=train_kw.get("frames", "0:1"),
-                         scenes=train_kw.get("scenes", 64), pairs_per_scene=train_kw.get("pairs_per_scene", 8),
-                         size=args.size, batch_size=args.batch_size, steps=args.steps, seed=seed,
-                         device=str(device), amp=args.amp, out=out, log_every=10, checkpoint_every=args.steps)
+    return TrainConfig(model=model, fusion=fusion, dataset=train_kw["name"], root=train_kw.get("root"),
+                       split=train_kw.get("split", "train"), frames=train_kw.get("frames", "0:1"),
+                       scenes=train_kw.get("scenes", 64), pairs_per_scene=train_kw.get("pairs_per_scene", 8),
+                       size=args.size, batch_size=args.batch_size, steps=args.steps, seed=seed,
+                       device=str(device), amp=args.amp, out=out, log_every=10, checkpoint_every=args.steps,
+                       workers=args.workers, cache=True)
+
+
+def run_one(dataset, method, seed, args, device, pairs=None):
+    config = train_config(dataset, method, seed, args, device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     start = time.perf_counter()
-    train(config, progress=not args.quiet)
+    train(config, progress=not args.quiet, dataset=pairs)
     wall = time.perf_counter() - start
     peak = torch.cuda.max_memory_allocated(device) if device.type == "cuda" else None
     return {"dataset": dataset, "method": METHODS[method][0], "seed": seed, "steps": args.steps, "batch_size": args.batch_size,
-            "size": args.size, "train_wall_s": wall, "peak_bytes": peak, "checkpoint": os.path.join(out, LAST),
+            "size": args.size, "train_wall_s": wall, "peak_bytes": peak, "checkpoint": os.path.join(config.out, LAST),
             "config": dataclasses.asdict(config)}
 
 
 def held_out(dataset, args):
-    _, kw = DATASETS[dataset]
-    kw = dict(kw)
+    _, kw = dataset_kwargs(dataset, args)
     name = kw.pop("name")
     data = build_dataset(name, size=args.size, seed=0, **kw)
-    return torch.utils.data.Subset(data, range(min(args.limit, len(data)))) if args.limit else data
+    if args.limit:
+        data = torch.utils.data.Subset(data, range(min(args.limit, len(data))))
+    return InMemory(data, args.workers, progress=not args.quiet, desc=f"{dataset}: held-out pairs")
 
 
 def aggregate(records):
@@ -153,7 +168,10 @@ def _parser():
     p.add_argument("--amp", action="store_true")
     p.add_argument("--runs", default="runs/compare", help="checkpoints and training logs")
     p.add_argument("--out", default="results/comparison", help="tables, JSON and plots")
+    p.add_argument("--7scenes-root", dest="root_7scenes", default=SHARED_7SCENES,
+                   help="the 7-Scenes sequence in the 3DMatch layout")
     p.add_argument("--limit", type=int, default=None, help="evaluate the first N held-out pairs only")
+    p.add_argument("--workers", type=int, default=0, help="data-loading processes (pairs are loaded once)")
     p.add_argument("--quiet", action="store_true", help="no per-run progress bars")
     return p
 
@@ -166,8 +184,9 @@ def run(argv=None):
     bad = [d for d in datasets if d not in DATASETS] + [m for m in methods if m not in METHODS]
     if bad:
         raise SystemExit(f"unknown datasets/methods {bad}; datasets {list(DATASETS)}, methods {list(METHODS)}")
-    if "7scenes" in datasets and not os.path.isdir(SHARED_7SCENES):
-        raise SystemExit(f"7scenes: the sequence is not at {SHARED_7SCENES}; pass --datasets synthetic")
+    if "7scenes" in datasets and not os.path.isdir(args.root_7scenes):
+        raise SystemExit(f"7scenes: the sequence is not at {args.root_7scenes}; pass --7scenes-root "
+                         "or --datasets synthetic")
     seeds = [int(s) for s in args.seeds.split(",")]
     device = pick_device(args.device)
     os.makedirs(args.out, exist_ok=True)
@@ -176,12 +195,16 @@ def run(argv=None):
     for dataset in datasets:
         test = held_out(dataset, args)
         per_pair[dataset] = {}
+        pairs = {}  # seed -> the training pairs, loaded once for all methods
         for method in methods:
             pooled = {"rotation": [], "translation": []}
             for seed in seeds:
                 done = sum(r["seed"] is not None for r in records)
                 print(f"[compare] {done + 1}/{total}: {dataset} / {method} / seed {seed}", file=sys.stderr)
-                rec = run_one(dataset, method, seed, args, device)
+                if seed not in pairs:
+                    pairs[seed] = training_set(train_config(dataset, method, seed, args, device),
+                                               progress=not args.quiet)
+                rec = run_one(dataset, method, seed, args, device, pairs[seed])
                 model = evaluate.load_model(rec["checkpoint"]).to(device)
                 res = evaluate.evaluate({"m": evaluate.ModelMethod(model, True, seed)}, test, device,
                                         progress=False, per_pair=True)["m"]

@@ -27,7 +27,8 @@ class TrainConfig:
     size: int = 128
     scenes: int = 64  # synthetic only
     pairs_per_scene: int = 8  # synthetic only
-    workers: int = 0
+    workers: int = 0  # data-loading processes
+    cache: bool = False  # load every pair once into memory (with `workers` processes)
     # optimisation (the paper's: Adam, lr 1e-4, eps 1e-4, weight decay 1e-6, batch 8)
     batch_size: int = 8  # per process
     steps: int = 1000

@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
 from .config import TrainConfig, add_arguments, from_args
-from .data import build_dataset
+from .data import InMemory, build_dataset
 from .models import build_encoder
 from .pipeline import Registration
 
@@ -139,7 +139,8 @@ def _batches(dataset, config, world, rank, start_step):
         epoch, skip = divmod(step, per_epoch)
         sampler.set_epoch(epoch)
         order = list(sampler)[skip * config.batch_size:per_epoch * config.batch_size]
-        loader = DataLoader(dataset, config.batch_size, sampler=order, num_workers=config.workers,
+        workers = 0 if isinstance(dataset, InMemory) else config.workers  # nothing left to load
+        loader = DataLoader(dataset, config.batch_size, sampler=order, num_workers=workers,
                             drop_last=True, persistent_workers=False)
         for batch in loader:
             yield step, batch
@@ -150,9 +151,17 @@ def _to(batch, device):
     return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
-def train(config, progress=True):
+def training_set(config, progress=True):
+    """The training pairs that `config` names, in memory if config.cache."""
+    dataset = build_dataset(config.dataset, config.root, config.split, config.size, config.spacing,
+                            config.frames, config.scenes, config.pairs_per_scene, config.seed)
+    return InMemory(dataset, config.workers, progress) if config.cache else dataset
+
+
+def train(config, progress=True, dataset=None):
     """Train and return the (unwrapped) Registration model. Under torchrun (WORLD_SIZE > 1)
-    each process trains its shard: NCCL on CUDA, gloo on CPU."""
+    each process trains its shard: NCCL on CUDA, gloo on CPU. `dataset`, when given, is
+    training_set(config) made earlier (runs that share their pairs load them once)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -180,8 +189,8 @@ def train(config, progress=True):
         model.load_state_dict(ckpt["model"])
         optimiser.load_state_dict(ckpt["optimizer"])
         step = ckpt["step"]
-    dataset = build_dataset(config.dataset, config.root, config.split, config.size, config.spacing,
-                            config.frames, config.scenes, config.pairs_per_scene, config.seed)
+    if dataset is None:
+        dataset = training_set(config, progress=is_main and progress)
     net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None) \
         if distributed else model
 
@@ -239,7 +248,9 @@ def train(config, progress=True):
         if logger:
             logger.close()
     if is_main and progress:
-        print(f"trained {step} steps; checkpoint {last}, logs {os.path.join(config.out, 'log.csv')}",
+        peak = (f"; peak GPU memory {torch.cuda.max_memory_allocated(device) / 2**20:.0f} MiB"
+                if device.type == "cuda" else "")
+        print(f"trained {step} steps; checkpoint {last}, logs {os.path.join(config.out, 'log.csv')}{peak}",
               file=sys.stderr)
     return model
 

@@ -8,6 +8,7 @@ from bilateral_slice import BilateralSliceApply, bilateral_slice_apply
 from bilateral_slice.reference import bilateral_slice_apply_reference
 
 from .conftest import NATIVE, WARP
+from .helpers import assert_matches_reference
 from .naive import slice_apply_at_pixels
 
 CUDA_NATIVE = [p for p in NATIVE if p.values[1] == "cuda"]
@@ -94,3 +95,38 @@ def test_tiny_grids_and_odd_sizes(backend, device, GD, GH, GW):
     gout = torch.randn_like(out)
     for a, r in zip(torch.autograd.grad(out, args, gout), torch.autograd.grad(ref, args, gout)):
         torch.testing.assert_close(a, r)
+
+
+# The group shapes with their own kernels (LLT's 64 channels in 32/16/8 groups, HDRNet),
+# with a grid window small enough to be staged in shared memory and one too large; and
+# a deep grid (GD > 8) whose gradient takes two passes over the depth bins.
+@pytest.mark.parametrize("backend, device", CUDA_NATIVE)
+@pytest.mark.parametrize("kin, off, mode", [(2, False, "llt"), (4, False, "llt"), (8, False, "llt"),
+                                            (3, True, "hdrnet"), (5, True, "llt")])
+@pytest.mark.parametrize("GD, GH, GW, H, W", [(3, 6, 5, 45, 70), (2, 60, 80, 60, 80), (11, 4, 4, 30, 33)])
+def test_specialised_group_shapes_match_reference(backend, device, kin, off, mode, GD, GH, GW, H, W):
+    groups, kout = 2, 3
+    case = dict(B=2, groups=groups, kin=kin, kout=kout, has_offset=off, mode=mode, GD=GD, GH=GH, GW=GW,
+                H=H, W=W, guide_range=(-0.5, 1.5), seed=kin * 100 + GD)
+    assert_matches_reference(backend, device, case, torch.float64, 1e-9)
+
+
+@pytest.mark.parametrize("backend, device", CUDA_NATIVE)
+def test_channel_last_grid_view_at_an_odd_offset(backend, device):
+    # A caller's grid that is already channel-last in memory but starts one float into
+    # its storage: the launcher's copy is then the caller's memory, not 16-byte aligned.
+    B, Cin, Cout, groups, GD, GH, GW = 2, 8, 8, 2, 3, 4, 4
+    Cg = Cout * (Cin // groups)
+    storage = torch.randn(B * GD * GH * GW * Cg + 1, device="cuda")
+    grid = storage[1:].view(B, GD, GH, GW, Cg).permute(0, 4, 1, 2, 3)
+    _, guide, inp = _inputs(B, Cin, Cout, groups, False, GD, GH, GW, 40, 50)
+    args = [t.requires_grad_() for t in (grid.detach().clone(), guide, inp)]
+    view = grid.requires_grad_()
+    out = bilateral_slice_apply(view, args[1], args[2], groups, False, "llt", backend)
+    ref = bilateral_slice_apply_reference(*args, groups, False, "llt")
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    gout = torch.randn_like(out)
+    got = torch.autograd.grad(out, [view, args[1], args[2]], gout)
+    want = torch.autograd.grad(ref, args, gout)
+    for a, r in zip(got, want):
+        torch.testing.assert_close(a, r, rtol=1e-4, atol=1e-4)

@@ -10,7 +10,7 @@ import pytest
 import torch
 from PIL import Image
 
-from gave.data import SHARED_7SCENES, DataError, FramePairs, SyntheticPairs, build_dataset, scannet, threedmatch, tum
+from gave.data import SHARED_7SCENES, DataError, FramePairs, InMemory, SyntheticPairs, build_dataset, scannet, threedmatch, tum
 from gave.data.pairs import resize_crop
 from gave.data.readers import quaternion_matrix
 from gave.geometry import backproject, project, transform
@@ -217,6 +217,18 @@ def test_synthetic_is_deterministic_and_held_out_scenes_differ():
     test = SyntheticPairs(2, 2, 32, seed=3, split="test")
     assert not torch.equal(a[0]["rgb0"], test[0]["rgb0"])
     assert not torch.equal(a[0]["rgb0"], SyntheticPairs(2, 2, 32, seed=4)[0]["rgb0"])
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_in_memory_copy_holds_the_same_pairs(workers):
+    data = SyntheticPairs(scenes=2, pairs_per_scene=2, size=32, seed=3)
+    cached = InMemory(data, workers=workers, progress=False)
+    assert len(cached) == len(data)
+    for i in range(len(data)):
+        a, b = data[i], cached[i]
+        assert a.keys() == b.keys()
+        for k in a:
+            assert torch.equal(a[k], b[k]) if torch.is_tensor(a[k]) else a[k] == b[k]
 
 
 def test_synthetic_motion_holes_and_geometry():

@@ -2,6 +2,7 @@
 RGB-D, the embedded synthetic dataset, and `build_dataset`, the one entry point that
 training and evaluation use."""
 
+from .cache import InMemory
 from .io import DataError, Frame
 from .pairs import DEFAULT_SIZE, DEFAULT_SPACING, FramePairs
 from .readers import scannet, threedmatch, tum
@@ -47,5 +48,5 @@ def build_dataset(name="synthetic", root=None, split="train", size=DEFAULT_SIZE,
     return FramePairs(frame_range(seqs, start, stop), spacing, size, source=f"{name} at {root}")
 
 
-__all__ = ["DATASETS", "DataError", "Frame", "FramePairs", "SHARED_7SCENES", "SyntheticPairs", "build_dataset",
+__all__ = ["DATASETS", "DataError", "Frame", "FramePairs", "InMemory", "SHARED_7SCENES", "SyntheticPairs", "build_dataset",
            "frame_range", "scannet", "threedmatch", "tum"]

@@ -9,15 +9,18 @@
 // floats); coefficients live in registers only. No integer division in the loops.
 //
 // Grid gradient: one block per cell (gy, gx) takes the pixels whose lower taps are
-// (gy, gx), so each pixel is visited once, and sums their contributions to the 2x2
-// cells (gy..gy+1, gx..gx+1) in shared memory, each thread owning its channels'
-// accumulators (no atomics). Cells are then added into the gradient in four launches,
-// one per parity class of (gy, gx): blocks of one launch touch disjoint cells, and every
-// cell receives its four contributions in the same order. The same bits every run.
+// (gy, gx), so each pixel is visited once; each thread owns one grid channel and sums,
+// in registers and in pixel order, its contributions to the 2x2 cells (gy..gy+1,
+// gx..gx+1) times the depth bins (no atomics). Cells are then added into the gradient
+// in four launches, one per parity class of (gy, gx): blocks of one launch touch
+// disjoint cells, and every cell receives its four contributions in the same order.
+// The same bits every run.
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
 
 #include <algorithm>
+#include <cstdint>
+#include <cstdlib>
 
 #include "bilateral_slice_kernels.cuh"
 
@@ -89,6 +92,30 @@ __device__ __forceinline__ void load_channels<4, true, float, float>(const float
   out[3] = v.w;
 }
 
+template <>
+__device__ __forceinline__ void load_channels<2, false, float, float>(const float* p, float* out) {
+  const float2 v = __ldg(reinterpret_cast<const float2*>(p));
+  out[0] = v.x;
+  out[1] = v.y;
+}
+template <>
+__device__ __forceinline__ void load_channels<2, true, float, float>(const float* p, float* out) {
+  const float2 v = *reinterpret_cast<const float2*>(p);
+  out[0] = v.x;
+  out[1] = v.y;
+}
+
+// N consecutive channels, as 16-byte loads where N allows (p aligned to N elements).
+template <int N, bool STAGED, typename T, typename A>
+__device__ __forceinline__ void load_run(const T* p, A* out) {
+  if constexpr (N % 4 == 0) {
+#pragma unroll
+    for (int q = 0; q < N; q += 4) load_channels<4, STAGED>(p + q, out + q);
+  } else {
+    load_channels<N, STAGED>(p, out);
+  }
+}
+
 // The part of an image's channel-last grid that a kernel reads through: either the
 // whole grid in global memory (cells y0 = x0 = 0, ny = GH, nx = GW, cell stride Cg) or
 // the block's window of it staged in shared memory (cell stride Cg + pad, so that
@@ -125,6 +152,10 @@ __device__ __forceinline__ PixelTaps<A> pixel_taps(const SliceShape& s, const Wi
   return p;
 }
 
+// Vector loads need their addresses aligned; the grid copy usually is (a fresh
+// allocation), a caller's already channel-last view need not be.
+bool aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
+
 dim3 pixel_blocks(const SliceShape& s) {
   return dim3(static_cast<unsigned int>((s.W + kTileX - 1) / kTileX),
               static_cast<unsigned int>((s.H + kTileY - 1) / kTileY), static_cast<unsigned int>(s.B));
@@ -134,6 +165,16 @@ dim3 pixel_blocks(const SliceShape& s) {
 // touch, and whether that fits the budget (else the kernels read global memory).
 constexpr int kCellPad = 4;
 constexpr size_t kStageBudget = 64 * 1024;
+
+// BILATERAL_SLICE_STAGE_KB overrides the budget: a tuning knob for bench.kernels (0
+// turns staging off; the device's per-block limit, 227 KB on Hopper, is the most).
+size_t stage_budget() {
+  static const size_t budget = [] {
+    const char* v = std::getenv("BILATERAL_SLICE_STAGE_KB");
+    return v ? static_cast<size_t>(std::strtoul(v, nullptr, 10)) * 1024 : kStageBudget;
+  }();
+  return budget;
+}
 
 struct Staging {
   int64_t ny, nx;  // window cells (upper bounds over all blocks)
@@ -160,7 +201,7 @@ int64_t widest_window(int64_t tile, int64_t size, int64_t cells) {
 template <typename A>
 Staging staging_for(const SliceShape& s, size_t elem) {
   Staging st{widest_window<A>(kTileY, s.H, s.GH), widest_window<A>(kTileX, s.W, s.GW), true};
-  st.enabled = st.bytes(s, elem) <= kStageBudget;
+  st.enabled = st.bytes(s, elem) <= stage_budget();
   return st;
 }
 
@@ -203,6 +244,18 @@ __device__ Window stage_window(const SliceShape& s, const T* __restrict__ grid_b
   return w;
 }
 
+// The grid that a pixel block reads: its image's channel-last grid, or (STAGED) the
+// block's window of it copied into shared memory; win describes which.
+template <typename T, typename A, bool STAGED>
+__device__ __forceinline__ const T* block_grid(const SliceShape& s, const T* __restrict__ grid_cl,
+                                               unsigned char* smem, Window& win) {
+  const T* grid_b = grid_cl + static_cast<int64_t>(blockIdx.z) * s.GD * s.GH * s.GW * s.Cg;
+  win = Window{0, 0, s.GH, s.GW, s.Cg};
+  if (!STAGED) return grid_b;
+  win = stage_window<T, A>(s, grid_b, reinterpret_cast<T*>(smem));
+  return reinterpret_cast<const T*>(smem);
+}
+
 template <typename T, typename A, int VEC, bool STAGED>
 __global__ void __launch_bounds__(kThreads)
     forward_kernel(const SliceShape s, const T* __restrict__ grid_cl, const T* __restrict__ guide,
@@ -211,12 +264,8 @@ __global__ void __launch_bounds__(kThreads)
   const int64_t x = static_cast<int64_t>(blockIdx.x) * kTileX + threadIdx.x;
   const int64_t y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
   const int64_t b = blockIdx.z;
-  const T* grid_b = grid_cl + b * s.GD * s.GH * s.GW * s.Cg;
-  Window win{0, 0, s.GH, s.GW, s.Cg};
-  if (STAGED) {
-    win = stage_window<T, A>(s, grid_b, reinterpret_cast<T*>(smem_raw));
-    grid_b = reinterpret_cast<const T*>(smem_raw);
-  }
+  Window win;
+  const T* grid_b = block_grid<T, A, STAGED>(s, grid_cl, smem_raw, win);
   if (x >= s.W || y >= s.H) return;
   const int64_t HW = s.H * s.W, p = y * s.W + x;
   const PixelTaps<A> t = pixel_taps<A>(s, win, y, x, to_acc<A>(guide[b * HW + p]));
@@ -263,12 +312,8 @@ __global__ void __launch_bounds__(kThreads)
   const int64_t x = static_cast<int64_t>(blockIdx.x) * kTileX + threadIdx.x;
   const int64_t y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
   const int64_t b = blockIdx.z;
-  const T* grid_b = grid_cl + b * s.GD * s.GH * s.GW * s.Cg;
-  Window win{0, 0, s.GH, s.GW, s.Cg};
-  if (STAGED) {
-    win = stage_window<T, A>(s, grid_b, reinterpret_cast<T*>(smem_raw));
-    grid_b = reinterpret_cast<const T*>(smem_raw);
-  }
+  Window win;
+  const T* grid_b = block_grid<T, A, STAGED>(s, grid_cl, smem_raw, win);
   if (x >= s.W || y >= s.H) return;
   const int64_t HW = s.H * s.W, p = y * s.W + x;
   const PixelTaps<A> t = pixel_taps<A>(s, win, y, x, to_acc<A>(guide[b * HW + p]));
@@ -301,36 +346,119 @@ __global__ void __launch_bounds__(kThreads)
   if (grad_guide) grad_guide[b * HW + p] = from_acc<T>(gguide);
 }
 
-// Launch geometry of the grid gradient: channels per block (a chunk of Cg), thread
-// groups ("parts") sharing a chunk's pixels, and pixels staged per round.
+// backward_pixels for a compile-time group shape (KIN inputs, OFFSET): each output
+// channel's K = KIN + OFFSET coefficients are one aligned run of the grid (16-byte loads
+// for float), and the group's input gradients stay in registers.
+template <typename T, typename A, int KIN, bool OFFSET, bool STAGED>
+__global__ void __launch_bounds__(kThreads)
+    backward_pixels_fixed_kernel(const SliceShape s, const T* __restrict__ grid_cl,
+                                 const T* __restrict__ guide, const T* __restrict__ input,
+                                 const T* __restrict__ grad_out, T* __restrict__ grad_input,
+                                 T* __restrict__ grad_guide) {
+  constexpr int K = KIN + (OFFSET ? 1 : 0);
+  extern __shared__ __align__(16) unsigned char smem_raw[];
+  const int64_t x = static_cast<int64_t>(blockIdx.x) * kTileX + threadIdx.x;
+  const int64_t y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
+  const int64_t b = blockIdx.z;
+  Window win;
+  const T* grid_b = block_grid<T, A, STAGED>(s, grid_cl, smem_raw, win);
+  if (x >= s.W || y >= s.H) return;
+  const int64_t HW = s.H * s.W, p = y * s.W + x;
+  const PixelTaps<A> t = pixel_taps<A>(s, win, y, x, to_acc<A>(guide[b * HW + p]));
+  const T* in = input + b * s.Cin * HW + p;
+  const T* go = grad_out + b * s.Cout * HW + p;
+  T* gin = grad_input ? grad_input + b * s.Cin * HW + p : nullptr;
+  A gguide = A(0);
+  for (int64_t g = 0; g < s.groups; ++g) {
+    A v[KIN], gsum[KIN];
+#pragma unroll
+    for (int i = 0; i < KIN; ++i) {
+      v[i] = to_acc<A>(in[(g * KIN + i) * HW]);
+      gsum[i] = A(0);
+    }
+    for (int64_t co = g * s.kout; co < (g + 1) * s.kout; ++co) {
+      const A gout = to_acc<A>(go[co * HW]);
+      A a[K], da[K];
+#pragma unroll
+      for (int k = 0; k < K; ++k) a[k] = da[k] = A(0);
+#pragma unroll
+      for (int tap = 0; tap < 8; ++tap) {
+        A val[K];
+        load_run<K, STAGED>(grid_b + t.off[tap] + co * K, val);
+#pragma unroll
+        for (int k = 0; k < K; ++k) {
+          a[k] += t.w[tap] * val[k];
+          da[k] += t.dw[tap] * val[k];
+        }
+      }
+#pragma unroll
+      for (int i = 0; i < KIN; ++i) {
+        gsum[i] += a[i] * gout;
+        gguide += da[i] * gout * v[i];
+      }
+      if (OFFSET) gguide += da[K - 1] * gout;
+    }
+    if (gin) {
+#pragma unroll
+      for (int i = 0; i < KIN; ++i) gin[(g * KIN + i) * HW] = from_acc<T>(gsum[i]);
+    }
+  }
+  if (grad_guide) grad_guide[b * HW + p] = from_acc<T>(gguide);
+}
+
+// Launch geometry of the grid gradient: channels per block (a chunk of Cg, one per
+// thread of a part), thread groups ("parts") splitting a chunk's pixels, pixels staged
+// per round, depth bins held in registers per pass (ZC), and the most output and input
+// channels that any chunk reads.
 struct GridGradLayout {
-  int channels, parts, pixels;
-  size_t smem_bytes(const SliceShape& s, size_t acc) const {
-    return pixels * (sizeof(int64_t) + 2 * sizeof(int)) +
-           (size_t(parts) * 4 * s.GD * channels + (s.Cin + s.Cout) * (pixels + 1) + pixels * 6) * acc;
+  int channels, parts, pixels, zc, stage_co, stage_ci;
+  int threads() const { return channels * parts; }
+  size_t smem_bytes(size_t acc) const {
+    const size_t stage = size_t(pixels) * sizeof(int64_t) +
+                         (size_t(pixels) * (4 + zc) + size_t(stage_co + stage_ci) * (pixels + 1)) * acc;
+    const size_t reduce = parts > 1 ? size_t(parts) * 4 * zc * channels * acc : 0;
+    return std::max(stage, reduce);
   }
 };
 
+// Output channels [co_lo, co_lo + n_co) and input channels [ci_lo, ci_lo + n_ci) that the
+// grid channels [c_begin, c_begin + n) read.
+struct ChunkChannels {
+  int64_t co_lo, n_co, ci_lo, n_ci;
+};
+BS_HOST_DEVICE ChunkChannels chunk_channels(const SliceShape& s, int64_t c_begin, int64_t n) {
+  const int64_t co_lo = c_begin / s.K, co_hi = (c_begin + n - 1) / s.K;
+  const int64_t g_lo = co_lo / s.kout, g_hi = co_hi / s.kout;
+  return {co_lo, co_hi - co_lo + 1, g_lo * s.kin, (g_hi - g_lo + 1) * s.kin};
+}
+
+int depth_chunk(int64_t GD) { return GD <= 1 ? 1 : GD <= 2 ? 2 : GD <= 3 ? 3 : GD <= 4 ? 4 : 8; }
+
 GridGradLayout grid_grad_layout(const SliceShape& s, size_t acc) {
   const size_t budget = 48 * 1024;
-  GridGradLayout l{static_cast<int>(std::min<int64_t>(s.Cg, kThreads)), 1, 32};
-  const size_t per_pixel = (s.Cin + s.Cout) * acc;  // staged channel values
-  if (per_pixel * (l.pixels + 1) > budget / 2)
-    l.pixels = static_cast<int>(std::max<size_t>(1, budget / 2 / per_pixel - 1));
-  while (l.channels > 1 && l.smem_bytes(s, acc) > budget) l.channels = (l.channels + 1) / 2;
+  const int64_t chunks = (s.Cg + kThreads - 1) / kThreads;
+  GridGradLayout l{static_cast<int>((s.Cg + chunks - 1) / chunks), 1, 128, depth_chunk(s.GD), 0, 0};
+  for (int64_t c = 0; c < s.Cg; c += l.channels) {
+    const ChunkChannels cc = chunk_channels(s, c, std::min<int64_t>(l.channels, s.Cg - c));
+    l.stage_co = std::max(l.stage_co, static_cast<int>(cc.n_co));
+    l.stage_ci = std::max(l.stage_ci, static_cast<int>(cc.n_ci));
+  }
+  while (l.pixels > 4 && l.smem_bytes(acc) > budget) l.pixels -= 4;
   // Few channels (HDRNet: 12): several thread groups split the pixels.
   while ((l.parts + 1) * l.channels <= kThreads) {
-    GridGradLayout more{l.channels, l.parts + 1, l.pixels};
-    if (more.smem_bytes(s, acc) > budget) break;
+    GridGradLayout more = l;
+    ++more.parts;
+    if (more.smem_bytes(acc) > budget) break;
     l = more;
   }
   return l;
 }
 
-// One block: cell (gy, gx) = (2*blockIdx.y + py, 2*blockIdx.x + px); blockIdx.z runs over
-// (image, channel chunk). accum, channel-last (B, GD, GH, GW, Cg), receives += of the
-// 2x2 cells.
-template <typename T, typename A>
+// One block: cell (gy, gx) = (2*blockIdx.y + py, 2*blockIdx.x + px), the pixels whose lower
+// taps are (gy, gx); blockIdx.z runs over (image, channel chunk). Each thread sums its
+// channel's contributions to the 2x2 cells (gy..gy+1, gx..gx+1) x ZC depth bins in
+// registers, in pixel order; accum, channel-last (B, GD, GH, GW, Cg), receives += of them.
+template <typename T, typename A, int ZC>
 __global__ void __launch_bounds__(kThreads)
     backward_grid_kernel(const SliceShape s, const GridGradLayout l, const int px, const int py,
                          const T* __restrict__ guide, const T* __restrict__ input,
@@ -341,100 +469,144 @@ __global__ void __launch_bounds__(kThreads)
   const int64_t chunks = (s.Cg + l.channels - 1) / l.channels;
   const int64_t b = blockIdx.z / chunks, c_begin = (blockIdx.z - b * chunks) * l.channels;
   const int n_ch = static_cast<int>(min(static_cast<int64_t>(l.channels), s.Cg - c_begin));
+  const ChunkChannels cc = chunk_channels(s, c_begin, n_ch);
 
-  extern __shared__ unsigned char smem_raw[];
+  extern __shared__ __align__(16) unsigned char smem_raw[];
   const int P = l.pixels, stride = P + 1, CC = l.channels;
-  // Widest types first, so that every array is aligned.
-  int64_t* s_pix = reinterpret_cast<int64_t*>(smem_raw);            // [P] pixel offsets
-  A* s_acc = reinterpret_cast<A*>(s_pix + P);                       // [part][slot][z][CC]
-  A* s_gout = s_acc + static_cast<size_t>(l.parts) * 4 * s.GD * CC;  // [Cout][stride]
-  A* s_in = s_gout + s.Cout * stride;                               // [Cin][stride]
-  A* s_w = s_in + s.Cin * stride;                                   // [P][4 slots, 2 depth]
-  int* s_z = reinterpret_cast<int*>(s_w + P * 6);                   // [P][2] depth bins
+  int64_t* s_pix = reinterpret_cast<int64_t*>(smem_raw);  // [P] pixel offsets
+  A* s_wxy = reinterpret_cast<A*>(s_pix + P);             // [P][4 cells]
+  A* s_wz = s_wxy + 4 * P;                                // [P][ZC depth bins]
+  A* s_gout = s_wz + ZC * P;                              // [n_co][stride]
+  A* s_in = s_gout + l.stage_co * stride;                 // [n_ci][stride]
+  A* s_red = reinterpret_cast<A*>(smem_raw);              // [part][cell][bin][CC], at the end
 
   const int part = threadIdx.x / CC, cl = threadIdx.x - part * CC;
-  const bool active = part < l.parts && cl < n_ch;
+  const bool active = cl < n_ch;
   const int64_t c = c_begin + cl;
   const int64_t co = c / s.K, i = c - co * s.K;
-  const int64_t ci = (co / s.kout) * s.kin + i;
   const bool is_input = i < s.kin;
-  A* acc = s_acc + static_cast<size_t>(part) * 4 * s.GD * CC + cl;
-  for (int64_t k = threadIdx.x; k < static_cast<int64_t>(l.parts) * 4 * s.GD * CC; k += blockDim.x)
-    s_acc[k] = A(0);
+  const int row_out = static_cast<int>(co - cc.co_lo);
+  const int row_in = static_cast<int>((co / s.kout) * s.kin + (is_input ? i : 0) - cc.ci_lo);
 
-  // The block's pixels: lower tap (gy, gx) on both axes.
   const int64_t ya = first_pixel_from_cell<A>(gy, s.H, s.GH), yb = first_pixel_from_cell<A>(gy + 1, s.H, s.GH);
   const int64_t xa = first_pixel_from_cell<A>(gx, s.W, s.GW), xb = first_pixel_from_cell<A>(gx + 1, s.W, s.GW);
   const int64_t width = xb - xa, n = (yb - ya) * width;
   const int64_t HW = s.H * s.W;
   const T* guide_b = guide + b * HW;
-  const T* in_b = input + b * s.Cin * HW;
-  const T* gout_b = grad_out + b * s.Cout * HW;
-  const int n_stage = static_cast<int>(s.Cin + s.Cout);
+  const T* gout_b = grad_out + (b * s.Cout + cc.co_lo) * HW;
+  const T* in_b = input + (b * s.Cin + cc.ci_lo) * HW;
+  const int n_stage = static_cast<int>(cc.n_co + cc.n_ci), n_co = static_cast<int>(cc.n_co);
 
-  for (int64_t base = 0; base < n; base += P) {
-    const int count = static_cast<int>(min(static_cast<int64_t>(P), n - base));
-    __syncthreads();  // previous round fully consumed (and s_acc zeroed on the first)
-    for (int k = threadIdx.x; k < count; k += blockDim.x) {
-      const int64_t q = base + k, y = ya + q / width, x = xa + q % width;
-      const Taps<A> ty = spatial_taps<A>(y, s.H, s.GH), tx = spatial_taps<A>(x, s.W, s.GW);
-      const Taps<A> tz = depth_taps<A>(to_acc<A>(guide_b[y * s.W + x]), s.GD, s.llt);
-      // Slot (sy, sx) is cell (gy + sy, gx + sx); taps clamped onto one cell add up.
-      const A wy0 = ty.w0 + (ty.i1 == gy ? ty.w1 : A(0)), wy1 = ty.i1 == gy ? A(0) : ty.w1;
-      const A wx0 = tx.w0 + (tx.i1 == gx ? tx.w1 : A(0)), wx1 = tx.i1 == gx ? A(0) : tx.w1;
-      A* w = s_w + k * 6;
-      w[0] = wy0 * wx0;
-      w[1] = wy0 * wx1;
-      w[2] = wy1 * wx0;
-      w[3] = wy1 * wx1;
-      w[4] = tz.w0;
-      w[5] = tz.w1;
-      s_z[2 * k] = static_cast<int>(tz.i0);
-      s_z[2 * k + 1] = static_cast<int>(tz.i1);
-      s_pix[k] = y * s.W + x;
-    }
-    __syncthreads();
-    for (int e = threadIdx.x; e < n_stage * count; e += blockDim.x) {
-      const int ch = e / count, k = e - ch * count;
-      if (ch < s.Cout)
-        s_gout[ch * stride + k] = to_acc<A>(gout_b[ch * HW + s_pix[k]]);
-      else
-        s_in[(ch - s.Cout) * stride + k] = to_acc<A>(in_b[(ch - s.Cout) * HW + s_pix[k]]);
-    }
-    __syncthreads();
-    if (active) {
-      const A* gorow = s_gout + co * stride;
-      const A* inrow = s_in + (is_input ? ci : 0) * stride;
-      for (int k = part; k < count; k += l.parts) {
-        const A d = gorow[k] * (is_input ? inrow[k] : A(1));
-        const A* w = s_w + k * 6;
-        const int z0 = s_z[2 * k], z1 = s_z[2 * k + 1];
+  for (int64_t z_begin = 0; z_begin < s.GD; z_begin += ZC) {
+    A acc[4][ZC];
 #pragma unroll
-        for (int slot = 0; slot < 4; ++slot) {
-          const A ws = w[slot] * d;
-          if (ws != A(0)) {
-            acc[(slot * s.GD + z0) * CC] += ws * w[4];
-            acc[(slot * s.GD + z1) * CC] += ws * w[5];
-          }
+    for (int cell = 0; cell < 4; ++cell)
+#pragma unroll
+      for (int j = 0; j < ZC; ++j) acc[cell][j] = A(0);
+    for (int64_t base = 0; base < n; base += P) {
+      const int count = static_cast<int>(min(static_cast<int64_t>(P), n - base));
+      __syncthreads();  // the previous round (or pass) fully consumed
+      for (int k = threadIdx.x; k < count; k += blockDim.x) {
+        const int64_t q = base + k, y = ya + q / width, x = xa + q % width;
+        const Taps<A> ty = spatial_taps<A>(y, s.H, s.GH), tx = spatial_taps<A>(x, s.W, s.GW);
+        const Taps<A> tz = depth_taps<A>(to_acc<A>(guide_b[y * s.W + x]), s.GD, s.llt);
+        // Cell (sy, sx) is (gy + sy, gx + sx); taps clamped onto one cell add up.
+        const A wy0 = ty.w0 + (ty.i1 == gy ? ty.w1 : A(0)), wy1 = ty.i1 == gy ? A(0) : ty.w1;
+        const A wx0 = tx.w0 + (tx.i1 == gx ? tx.w1 : A(0)), wx1 = tx.i1 == gx ? A(0) : tx.w1;
+        A* w = s_wxy + 4 * k;
+        w[0] = wy0 * wx0;
+        w[1] = wy0 * wx1;
+        w[2] = wy1 * wx0;
+        w[3] = wy1 * wx1;
+        A* wz = s_wz + ZC * k;
+#pragma unroll
+        for (int j = 0; j < ZC; ++j)
+          wz[j] = (tz.i0 == z_begin + j ? tz.w0 : A(0)) + (tz.i1 == z_begin + j ? tz.w1 : A(0));
+        s_pix[k] = y * s.W + x;
+      }
+      __syncthreads();
+      for (int e = threadIdx.x; e < n_stage * count; e += blockDim.x) {
+        const int ch = e / count, k = e - ch * count;
+        if (ch < n_co)
+          s_gout[ch * stride + k] = to_acc<A>(gout_b[ch * HW + s_pix[k]]);
+        else
+          s_in[(ch - n_co) * stride + k] = to_acc<A>(in_b[(ch - n_co) * HW + s_pix[k]]);
+      }
+      __syncthreads();
+      if (active) {
+        const A* gorow = s_gout + row_out * stride;
+        const A* inrow = s_in + row_in * stride;
+        for (int k = part; k < count; k += l.parts) {
+          const A d = gorow[k] * (is_input ? inrow[k] : A(1));
+          A ws[4], wz[ZC];
+          load_run<4, true>(s_wxy + 4 * k, ws);  // broadcast: one pixel for the whole part
+          load_run<ZC, true>(s_wz + ZC * k, wz);
+#pragma unroll
+          for (int cell = 0; cell < 4; ++cell) ws[cell] *= d;
+#pragma unroll
+          for (int cell = 0; cell < 4; ++cell)
+#pragma unroll
+            for (int j = 0; j < ZC; ++j) acc[cell][j] += ws[cell] * wz[j];
         }
       }
     }
-  }
-  __syncthreads();
-  // Fixed-order sum over the parts, added into the four cells. The accumulator is
-  // channel-last, so consecutive threads add into consecutive addresses.
-  const int per_slot = static_cast<int>(s.GD) * n_ch;
-  for (int k = threadIdx.x; k < 4 * per_slot; k += blockDim.x) {
-    const int slot = k / per_slot, rest = k - slot * per_slot;
-    const int z = rest / n_ch, ch = rest - z * n_ch;
-    const int64_t cy = gy + slot / 2, cx = gx + slot % 2;
-    if (cy >= s.GH || cx >= s.GW) continue;
-    A sum = A(0);
-    for (int pt = 0; pt < l.parts; ++pt) sum += s_acc[((pt * 4 + slot) * s.GD + z) * CC + ch];
-    accum[(((b * s.GD + z) * s.GH + cy) * s.GW + cx) * s.Cg + c_begin + ch] += sum;
+    // Add the pass's sums into the four cells (channel-last: consecutive threads add into
+    // consecutive addresses); with several parts, first their fixed-order sum.
+    if (l.parts == 1) {
+      if (active) {
+#pragma unroll
+        for (int cell = 0; cell < 4; ++cell) {
+          const int64_t cy = gy + cell / 2, cx = gx + cell % 2;
+          if (cy >= s.GH || cx >= s.GW) continue;
+#pragma unroll
+          for (int j = 0; j < ZC; ++j) {
+            const int64_t z = z_begin + j;
+            if (z < s.GD) accum[(((b * s.GD + z) * s.GH + cy) * s.GW + cx) * s.Cg + c] += acc[cell][j];
+          }
+        }
+      }
+      continue;
+    }
+    __syncthreads();  // staging buffers free: reuse them for the parts' sums
+    if (active) {
+#pragma unroll
+      for (int cell = 0; cell < 4; ++cell)
+#pragma unroll
+        for (int j = 0; j < ZC; ++j) s_red[((part * 4 + cell) * ZC + j) * CC + cl] = acc[cell][j];
+    }
+    __syncthreads();
+    for (int k = threadIdx.x; k < 4 * ZC * n_ch; k += blockDim.x) {
+      const int cell = k / (ZC * n_ch), rest = k - cell * ZC * n_ch;
+      const int j = rest / n_ch, ch = rest - j * n_ch;
+      const int64_t cy = gy + cell / 2, cx = gx + cell % 2, z = z_begin + j;
+      if (cy >= s.GH || cx >= s.GW || z >= s.GD) continue;
+      A sum = A(0);
+      for (int pt = 0; pt < l.parts; ++pt) sum += s_red[((pt * 4 + cell) * ZC + j) * CC + ch];
+      accum[(((b * s.GD + z) * s.GH + cy) * s.GW + cx) * s.Cg + c_begin + ch] += sum;
+    }
   }
 }
 
+template <typename T, typename A, int ZC>
+cudaError_t launch_backward_grid(const SliceShape& s, const GridGradLayout& l, const T* guide,
+                                 const T* input, const T* grad_out, A* accum, cudaStream_t stream) {
+  const size_t smem = l.smem_bytes(sizeof(A));
+  cudaError_t e;
+  if (smem > 48 * 1024) {  // only for extreme channel counts
+    e = cudaFuncSetAttribute(backward_grid_kernel<T, A, ZC>, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                             static_cast<int>(smem));
+    if (e != cudaSuccess) return e;
+  }
+  const int64_t chunks = (s.Cg + l.channels - 1) / l.channels;
+  const dim3 blocks(static_cast<unsigned int>((s.GW + 1) / 2), static_cast<unsigned int>((s.GH + 1) / 2),
+                    static_cast<unsigned int>(s.B * chunks));
+  for (int color = 0; color < 4; ++color) {  // fixed order: (0,0), (1,0), (0,1), (1,1)
+    backward_grid_kernel<T, A, ZC><<<blocks, l.threads(), smem, stream>>>(s, l, color & 1, color >> 1, guide,
+                                                                         input, grad_out, accum);
+    if ((e = cudaGetLastError()) != cudaSuccess) return e;
+  }
+  return cudaSuccess;
+}
 
 }  // namespace
 
@@ -446,7 +618,7 @@ cudaError_t forward(const SliceShape& s, const T* grid_cl, const T* guide, const
   const dim3 threads(kTileX, kTileY);
   const Staging st = staging_for<A>(s, sizeof(T));
   const size_t smem = st.bytes(s, sizeof(T));
-  const bool vec4 = sizeof(T) == 4 && sizeof(A) == 4 && s.Cg % 4 == 0;
+  const bool vec4 = sizeof(T) == 4 && sizeof(A) == 4 && s.Cg % 4 == 0 && aligned16(grid_cl);
   auto kernel = vec4 ? (st.enabled ? forward_kernel<T, A, 4, true> : forward_kernel<T, A, 4, false>)
                      : (st.enabled ? forward_kernel<T, A, 1, true> : forward_kernel<T, A, 1, false>);
   if (smem > 48 * 1024) {
@@ -465,7 +637,21 @@ cudaError_t backward_pixels(const SliceShape& s, const T* grid_cl, const T* guid
   using A = acc_t<T>;
   const Staging st = staging_for<A>(s, sizeof(T));
   const size_t smem = st.bytes(s, sizeof(T));
-  auto kernel = st.enabled ? backward_pixels_kernel<T, A, true> : backward_pixels_kernel<T, A, false>;
+  auto pick = [&](auto staged, auto direct) { return st.enabled ? staged : direct; };
+  using Kernel = decltype(&backward_pixels_kernel<T, A, true>);
+  Kernel kernel = pick(backward_pixels_kernel<T, A, true>, backward_pixels_kernel<T, A, false>);
+  // The group shapes of LLT (64 channels in 32, 16 or 8 groups) and of HDRNet; vector
+  // loads need an aligned grid (not so for a caller's channel-last view at an odd offset).
+  if (aligned16(grid_cl)) {
+    if (!s.has_offset && s.kin == 2)
+      kernel = pick(backward_pixels_fixed_kernel<T, A, 2, false, true>, backward_pixels_fixed_kernel<T, A, 2, false, false>);
+    else if (!s.has_offset && s.kin == 4)
+      kernel = pick(backward_pixels_fixed_kernel<T, A, 4, false, true>, backward_pixels_fixed_kernel<T, A, 4, false, false>);
+    else if (!s.has_offset && s.kin == 8)
+      kernel = pick(backward_pixels_fixed_kernel<T, A, 8, false, true>, backward_pixels_fixed_kernel<T, A, 8, false, false>);
+    else if (s.has_offset && s.kin == 3)
+      kernel = pick(backward_pixels_fixed_kernel<T, A, 3, true, true>, backward_pixels_fixed_kernel<T, A, 3, true, false>);
+  }
   if (smem > 48 * 1024) {
     const cudaError_t e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
                                                static_cast<int>(smem));
@@ -481,24 +667,16 @@ cudaError_t backward_grid(const SliceShape& s, const T* guide, const T* input, c
                           A* accum, cudaStream_t stream) {
   const int64_t numel = s.B * s.Cg * s.GD * s.GH * s.GW;
   if (numel == 0) return cudaSuccess;
-  cudaError_t e = cudaMemsetAsync(accum, 0, numel * sizeof(A), stream);
+  const cudaError_t e = cudaMemsetAsync(accum, 0, numel * sizeof(A), stream);
   if (e != cudaSuccess) return e;
   const GridGradLayout l = grid_grad_layout(s, sizeof(A));
-  const size_t smem = l.smem_bytes(s, sizeof(A));
-  if (smem > 48 * 1024) {  // only for extreme channel or bin counts
-    e = cudaFuncSetAttribute(backward_grid_kernel<T, A>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                             static_cast<int>(smem));
-    if (e != cudaSuccess) return e;
+  switch (l.zc) {
+    case 1: return launch_backward_grid<T, A, 1>(s, l, guide, input, grad_out, accum, stream);
+    case 2: return launch_backward_grid<T, A, 2>(s, l, guide, input, grad_out, accum, stream);
+    case 3: return launch_backward_grid<T, A, 3>(s, l, guide, input, grad_out, accum, stream);
+    case 4: return launch_backward_grid<T, A, 4>(s, l, guide, input, grad_out, accum, stream);
+    default: return launch_backward_grid<T, A, 8>(s, l, guide, input, grad_out, accum, stream);
   }
-  const int64_t chunks = (s.Cg + l.channels - 1) / l.channels;
-  const dim3 blocks(static_cast<unsigned int>((s.GW + 1) / 2), static_cast<unsigned int>((s.GH + 1) / 2),
-                    static_cast<unsigned int>(s.B * chunks));
-  for (int color = 0; color < 4; ++color) {  // fixed order: (0,0), (1,0), (0,1), (1,1)
-    backward_grid_kernel<T, A><<<blocks, kThreads, smem, stream>>>(s, l, color & 1, color >> 1, guide,
-                                                                  input, grad_out, accum);
-    if ((e = cudaGetLastError()) != cudaSuccess) return e;
-  }
-  return cudaSuccess;
 }
 
 #define BS_INSTANTIATE(T)                                                                     \
