@@ -51,7 +51,7 @@ def run_sweep(args):
     from . import sweep, system
 
     if args.from_json:
-        with open(args.from_json) as f:
+        with open(args.from_json, encoding="utf-8") as f:
             result = json.load(f)
         result["headline"] = sweep.headline(result["encoder"])
         stem = os.path.basename(args.from_json).removesuffix(".json").removesuffix("_partial")
@@ -64,7 +64,7 @@ def run_sweep(args):
 
     def partial(result):  # what a run cut short leaves behind
         os.makedirs(out, exist_ok=True)
-        with open(os.path.join(out, stem + "_partial.json"), "w") as f:
+        with open(os.path.join(out, stem + "_partial.json"), "w", encoding="utf-8") as f:
             json.dump(dict(result, system=info), f, indent=2)
 
     result = sweep.run(device, quick=args.quick, compile_reference=args.compile_reference,
@@ -89,9 +89,9 @@ def _render_sweep(result, out, stem):
 def _write(out, stem, markdown, result):
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, stem)
-    with open(path + ".md", "w") as f:
+    with open(path + ".md", "w", encoding="utf-8") as f:
         f.write(markdown)
-    with open(path + ".json", "w") as f:
+    with open(path + ".json", "w", encoding="utf-8") as f:
         json.dump(result, f, indent=2)
     print(f"[bench] wrote {path}.md and {path}.json", file=sys.stderr)
 

@@ -25,9 +25,10 @@ def op_config(n_grid, n_group, H, W, B):
 def plan(device, quick):
     if quick:
         return {"B": 1, "sizes": ((64, 64),), "encoder_size": 64, "warmup": 1, "repeat": 2}
-    if device.type == "cuda":  # 27 op configs, each compiling the reference afresh
+    # 27 op configs, each compiling the reference afresh: few repeats (still medians after warm-up)
+    if device.type == "cuda":
         return {"B": 8, "sizes": SIZES, "encoder_size": 128, "warmup": 2, "repeat": 5}
-    return {"B": 2, "sizes": SIZES, "encoder_size": 128, "warmup": 3, "repeat": 10}
+    return {"B": 2, "sizes": SIZES, "encoder_size": 128, "warmup": 1, "repeat": 5}  # 2 cores: about an hour
 
 
 def run(device, quick=False, compile_reference=False, progress=None, partial=None):
@@ -70,22 +71,44 @@ def completeness(result):
             "encoder": len(enc_done), "encoder_planned": len(N_GRIDS) * len(N_GROUPS)}
 
 
-def _rel(rows, key, n_grid, n_group, backend):
-    at = {(r["n_grid"], r["n_group"]): r[key] for r in rows if r["backend"] == backend}
-    return 100.0 * (at[(n_grid, n_group)] / at[BASE] - 1)
+# (name, (n_grid, n_group)) of the settings compared with BASE
+CHANGES = (("n_grid 2 vs 3", (2, 16)), ("n_grid 4 vs 3", (4, 16)),
+           ("n_group 8 vs 16", (3, 8)), ("n_group 32 vs 16", (3, 32)))
 
 
 def headline(enc_rows):
-    """Encoder-level extra peak memory and time of n_grid 4 over 3 and n_group 8 over 16."""
+    """Encoder level, per backend and change against BASE: relative peak memory and time
+    (percent) and the extra peak memory in MiB. Changes whose rows are missing (a run cut
+    short) are left out."""
     out = {}
     for backend in encoder.BACKENDS:
-        out[backend] = {
-            "n_grid 4 vs 3": {"memory_pct": _rel(enc_rows, "peak_bytes", 4, 16, backend),
-                              "time_pct": _rel(enc_rows, "step_ms", 4, 16, backend)},
-            "n_group 8 vs 16": {"memory_pct": _rel(enc_rows, "peak_bytes", 3, 8, backend),
-                                "time_pct": _rel(enc_rows, "step_ms", 3, 8, backend)},
-        }
+        at = {(r["n_grid"], r["n_group"]): r for r in enc_rows if r["backend"] == backend}
+        out[backend] = {}
+        for change, setting in CHANGES:
+            if setting not in at or BASE not in at:
+                continue
+            new, base = at[setting], at[BASE]
+            out[backend][change] = {
+                "memory_pct": 100.0 * (new["peak_bytes"] / base["peak_bytes"] - 1),
+                "extra_mib": (new["peak_bytes"] - base["peak_bytes"]) / 2**20,
+                "time_pct": 100.0 * (new["step_ms"] / base["step_ms"] - 1)}
     return out
+
+
+def headline_markdown(h):
+    """The README's table: the cost of each change for the reference and the fused op."""
+    lines = ["| change | paper (materialising) | reference memory | fused memory | fused extra / reference extra "
+             "| reference time | fused time |", "|---|---|---|---|---|---|---|"]
+    for change, _ in CHANGES:
+        if change not in h.get("reference", {}) or change not in h.get("native", {}):
+            continue
+        ref, fused = h["reference"][change], h["native"][change]
+        paper = f"+{PAPER[change]}%" if change in PAPER else "-"
+        ratio = (f"{fused['extra_mib'] / ref['extra_mib']:.2f}" if ref["extra_mib"] > 0 else "-")
+        lines.append(f"| {change} | {paper} | {ref['memory_pct']:+.1f}% ({ref['extra_mib']:+.0f} MiB) | "
+                     f"{fused['memory_pct']:+.1f}% ({fused['extra_mib']:+.0f} MiB) | {ratio} | "
+                     f"{ref['time_pct']:+.1f}% | {fused['time_pct']:+.1f}% |")
+    return "\n".join(lines)
 
 
 def markdown(result):
@@ -96,12 +119,9 @@ def markdown(result):
         lines += [f"Cut short: {c['encoder']} of {c['encoder_planned']} encoder and {c['op']} of "
                   f"{c['op_planned']} op configurations measured.", ""]
     lines += ["## Encoder: relative cost against n_grid=3, n_group=16 (same run)", "",
-             "| change | paper (materialising) | reference memory | fused memory | reference time | fused time |",
-             "|---|---|---|---|---|---|"]
-    for change, paper in PAPER.items():
-        ref, fused = h["reference"][change], h["native"][change]
-        lines.append(f"| {change} | +{paper}% | {ref['memory_pct']:+.1f}% | {fused['memory_pct']:+.1f}% | "
-                     f"{ref['time_pct']:+.1f}% | {fused['time_pct']:+.1f}% |")
+              "Peak memory and forward+backward time of the GAVE encoder on both views; the extra "
+              "peak memory of a change in MiB, and the fused op's extra as a share of the reference's.",
+              "", headline_markdown(h)]
     lines += ["", "## Encoder: forward+backward of both views", "", encoder.markdown(result["encoder"]), "",
               "## Op", "", "| n_grid | n_group | size | backend | fwd ms | bwd ms | fwd+bwd ms | peak MiB |",
               "|---|---|---|---|---|---|---|---|"]

@@ -61,11 +61,11 @@ def train_config(dataset, method, seed, args, device):
 def run_one(dataset, method, seed, args, device, pairs=None):
     config = train_config(dataset, method, seed, args, device)
     if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
+        torch.cuda.reset_peak_memory_stats()
     start = time.perf_counter()
     train(config, progress=not args.quiet, dataset=pairs)
     wall = time.perf_counter() - start
-    peak = torch.cuda.max_memory_allocated(device) if device.type == "cuda" else None
+    peak = torch.cuda.max_memory_allocated() if device.type == "cuda" else None
     return {"dataset": dataset, "method": METHODS[method][0], "seed": seed, "steps": args.steps, "batch_size": args.batch_size,
             "size": args.size, "train_wall_s": wall, "peak_bytes": peak, "checkpoint": os.path.join(config.out, LAST),
             "config": dataclasses.asdict(config)}
@@ -212,7 +212,7 @@ def run(argv=None):
                     pooled[k] += res["per_pair"][k]
                 rec["metrics"] = {k: v for k, v in res.items() if k != "per_pair"}
                 records.append(rec)
-                with open(os.path.join(args.out, "runs.json"), "w") as f:  # after every run: nothing lost
+                with open(os.path.join(args.out, "runs.json"), "w", encoding="utf-8") as f:  # after every run: nothing lost
                     json.dump(records, f, indent=2)
             per_pair[dataset][METHODS[method][0]] = pooled
         baselines = {"SIFT + RANSAC": evaluate.sift_method(0), "identity": evaluate.fixed_pose_method("identity")}
@@ -224,15 +224,15 @@ def run(argv=None):
     table = aggregate(records)
     verdict = ordering(table)
     md = markdown(table, verdict, args, device)
-    with open(os.path.join(args.out, "comparison.md"), "w") as f:
+    with open(os.path.join(args.out, "comparison.md"), "w", encoding="utf-8") as f:
         f.write(md)
-    with open(os.path.join(args.out, "comparison.json"), "w") as f:
+    with open(os.path.join(args.out, "comparison.json"), "w", encoding="utf-8") as f:
         json.dump({"table": table, "ordering": verdict, "args": vars(args), "device": str(device),
                    "torch": torch.__version__}, f, indent=2)
-    with open(os.path.join(args.out, "runs.json"), "w") as f:
+    with open(os.path.join(args.out, "runs.json"), "w", encoding="utf-8") as f:
         json.dump(records, f, indent=2)
     plot_cdfs(per_pair, os.path.join(args.out, "error_cdfs.png"))
-    print(md)
+    evaluate.print_text(md)
     print(f"[compare] wrote {args.out}/comparison.md, comparison.json, runs.json, error_cdfs.png", file=sys.stderr)
     return table, verdict
 

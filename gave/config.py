@@ -56,7 +56,7 @@ def _read_file(path):
     elif path.endswith((".yaml", ".yml")):
         import yaml
 
-        with open(path) as f:
+        with open(path, encoding="utf-8") as f:
             data = yaml.safe_load(f) or {}
     else:
         raise ValueError(f"config file must be .yaml, .yml or .toml, got {path}")

@@ -163,15 +163,22 @@ def markdown(results, title):
                       table2(results), ""])
 
 
+def print_text(text):
+    """print, replacing what the terminal's encoding cannot show (an ASCII locale: the
+    tables' degree and plus-minus signs) rather than failing after the work is done."""
+    encoding = sys.stdout.encoding or "utf-8"
+    print(text.encode(encoding, "replace").decode(encoding))
+
+
 def write(results, out, title):
     os.makedirs(out, exist_ok=True)
     md = markdown(results, title)
-    with open(os.path.join(out, "results.md"), "w") as f:
+    with open(os.path.join(out, "results.md"), "w", encoding="utf-8") as f:
         f.write(md)
-    with open(os.path.join(out, "results.json"), "w") as f:
+    with open(os.path.join(out, "results.json"), "w", encoding="utf-8") as f:
         json.dump(results, f, indent=2)
     keys = sorted({k for s in results.values() for k in s if k != "per_pair"})
-    with open(os.path.join(out, "results.csv"), "w", newline="") as f:
+    with open(os.path.join(out, "results.csv"), "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(["method"] + keys)
         for method, s in results.items():
@@ -228,7 +235,7 @@ def run(argv=None):
     results = evaluate(methods, dataset, device, args.batch_size)
     title = (f"Evaluation on {args.dataset} ({args.split}, {len(dataset)} pairs, {args.size}x{args.size}"
              f"{', boosted alignment' if args.boost_alignment else ''})")
-    print(write(results, args.out, title))
+    print_text(write(results, args.out, title))
     print(f"wrote {args.out}/results.md, results.json, results.csv", file=sys.stderr)
     return results
 

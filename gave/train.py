@@ -100,7 +100,7 @@ class Logger:
     def __init__(self, out, resume):
         self.csv_path = os.path.join(out, "log.csv")
         new = not (resume and os.path.exists(self.csv_path))
-        self.file = open(self.csv_path, "w" if new else "a", newline="")
+        self.file = open(self.csv_path, "w" if new else "a", newline="", encoding="utf-8")
         self.csv = csv.DictWriter(self.file, self.FIELDS)
         if new:
             self.csv.writeheader()

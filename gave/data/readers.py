@@ -103,7 +103,7 @@ def threedmatch(root, scenes=None):
 
 def _read_tum_list(path, columns):
     rows = []
-    with open(require_file(path)) as f:
+    with open(require_file(path), encoding="utf-8") as f:
         for k, line in enumerate(f, 1):
             line = line.strip()
             if not line or line.startswith("#"):
