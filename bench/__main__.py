@@ -40,8 +40,11 @@ def _parser():
     sw.add_argument("--quick", action="store_true", help="tiny sizes, a couple of minutes on a CPU")
     sw.add_argument("--compile-reference", action="store_true")
     sw.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
-    sw.add_argument("--from-json", default=None, metavar="PATH",
-                    help="only write the tables and plots of a saved sweep (e.g. a _partial.json)")
+    sw.add_argument("--sizes", default=None, help="only these op sizes, e.g. 480x640 (a part of the plan)")
+    sw.add_argument("--no-encoder", action="store_true", help="skip the encoder part")
+    sw.add_argument("--from-json", nargs="+", default=None, metavar="PATH",
+                    help="only write the tables and plots of saved sweeps (e.g. a _partial.json); "
+                         "several runs of parts of one plan are merged")
     return p
 
 
@@ -51,15 +54,27 @@ def run_sweep(args):
     from . import sweep, system
 
     if args.from_json:
-        with open(args.from_json, encoding="utf-8") as f:
-            result = json.load(f)
+        runs = []
+        for path in args.from_json:
+            with open(path, encoding="utf-8") as f:
+                runs.append(json.load(f))
+        result = sweep.merge(runs)
         result["headline"] = sweep.headline(result["encoder"])
-        stem = os.path.basename(args.from_json).removesuffix(".json").removesuffix("_partial")
-        _render_sweep(result, args.out or os.path.dirname(os.path.abspath(args.from_json)), stem)
+        first = args.from_json[0]
+        stem = os.path.basename(first).removesuffix(".json").removesuffix("_partial")
+        _render_sweep(result, args.out or os.path.dirname(os.path.abspath(first)), stem)
         return
+    sizes = None
+    if args.sizes:
+        try:
+            sizes = [tuple(int(v) for v in hw.split("x")) for hw in args.sizes.split(",")]
+        except ValueError:
+            sys.exit(f"--sizes: expected HxW[,HxW...], e.g. 480x640, got {args.sizes!r}")
     device = torch.device(args.device)
     info = system.describe(device)
     stem = f"sweep_{device.type}" + ("_quick" if args.quick else "")
+    if sizes or args.no_encoder:  # a part of the plan: its own files (merge them with --from-json)
+        stem += "_" + ("-".join(f"{h}x{w}" for h, w in sizes) if sizes else "op")
     out = args.out or os.path.join(RESULTS, system.machine_slug(info))
 
     def partial(result):  # what a run cut short leaves behind
@@ -68,7 +83,8 @@ def run_sweep(args):
             json.dump(dict(result, system=info), f, indent=2)
 
     result = sweep.run(device, quick=args.quick, compile_reference=args.compile_reference,
-                       progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True), partial=partial)
+                       progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True), partial=partial,
+                       sizes=sizes, encoder_part=not args.no_encoder)
     result["system"] = info
     _render_sweep(result, out, stem)
     os.remove(os.path.join(out, stem + "_partial.json"))

@@ -28,19 +28,24 @@ def plan(device, quick):
     # 27 op configs, each compiling the reference afresh: few repeats (still medians after warm-up)
     if device.type == "cuda":
         return {"B": 8, "sizes": SIZES, "encoder_size": 128, "warmup": 2, "repeat": 5}
-    return {"B": 2, "sizes": SIZES, "encoder_size": 128, "warmup": 1, "repeat": 5}  # 2 cores: about an hour
+    return {"B": 2, "sizes": SIZES, "encoder_size": 128, "warmup": 1, "repeat": 5}
 
 
-def run(device, quick=False, compile_reference=False, progress=None, partial=None):
+def run(device, quick=False, compile_reference=False, progress=None, partial=None, sizes=None, encoder_part=True):
     """The sweep, the encoder (the headline) first; `partial(result_so_far)` after each
-    config, so that a run cut short still leaves its measurements."""
+    config, so that a run cut short still leaves its measurements. `sizes` and
+    `encoder_part` select a part of the plan (long CPU runs are split; see merge)."""
     p = plan(device, quick)
+    if sizes:
+        p["sizes"] = tuple(tuple(hw) for hw in sizes)
+    if not encoder_part:
+        p["encoder_size"] = None
     op_rows, enc_rows = [], []
 
     def so_far():
         return {"plan": {**p, "sizes": [list(hw) for hw in p["sizes"]]}, "op": op_rows, "encoder": enc_rows}
 
-    for n_grid in N_GRIDS:
+    for n_grid in N_GRIDS if encoder_part else ():
         for n_group in N_GROUPS:
             if progress:
                 progress(f"encoder grid{n_grid}-group{n_group}")
@@ -60,6 +65,23 @@ def run(device, quick=False, compile_reference=False, progress=None, partial=Non
                 if partial:
                     partial(so_far())
     return dict(so_far(), headline=headline(enc_rows))
+
+
+def merge(results):
+    """One result from runs of parts of one plan (the same device and batch): the rows of
+    each later run are added where the earlier ones have none for that configuration."""
+    out = {k: v for k, v in results[0].items()}
+    out["plan"] = dict(out["plan"], sizes=[list(hw) for hw in out["plan"]["sizes"]])
+    out["op"], out["encoder"] = list(out["op"]), list(out["encoder"])
+    for other in results[1:]:
+        if other["plan"]["B"] != out["plan"]["B"] or other["system"].get("gpu") != out["system"].get("gpu"):
+            raise ValueError("merge: the runs differ in batch size or device")
+        have_op = {(r["n_grid"], r["n_group"], r["H"], r["W"], r["backend"]) for r in out["op"]}
+        have_enc = {(r["n_grid"], r["n_group"], r["backend"]) for r in out["encoder"]}
+        out["op"] += [r for r in other["op"] if (r["n_grid"], r["n_group"], r["H"], r["W"], r["backend"]) not in have_op]
+        out["encoder"] += [r for r in other["encoder"] if (r["n_grid"], r["n_group"], r["backend"]) not in have_enc]
+        out["plan"]["sizes"] += [list(hw) for hw in other["plan"]["sizes"] if list(hw) not in out["plan"]["sizes"]]
+    return out
 
 
 def completeness(result):

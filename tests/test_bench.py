@@ -1,6 +1,7 @@
 """Smoke tests of the benchmark code paths (tiny sizes, one repeat): they must run and
 report every available backend; the numbers themselves come from bench/ runs."""
 
+import pytest
 import torch
 
 from bench import configs, measure, op
@@ -36,3 +37,22 @@ def test_quick_sweep_writes_tables_json_and_plot(tmp_path):
     assert set(result["headline"]) == {"native", "reference"}
     assert (tmp_path / "sweep_cpu_quick.png").stat().st_size > 10_000
     assert "n_group 8 vs 16" in (tmp_path / "sweep_cpu_quick.md").read_text()
+
+
+def test_sweep_parts_merge_into_one_plan():
+    from bench import sweep
+
+    def part(sizes, op_sizes, encoder):
+        return {"plan": {"B": 2, "sizes": [list(s) for s in sizes]}, "system": {"device": "cpu"},
+                "op": [{"n_grid": 3, "n_group": 16, "H": h, "W": w, "backend": "native"} for h, w in op_sizes],
+                "encoder": [{"n_grid": 3, "n_group": 16, "backend": "native"}] if encoder else []}
+
+    first = part([(64, 64), (96, 96)], [(64, 64)], True)  # cut short before 96x96
+    later = part([(96, 96)], [(96, 96), (64, 64)], False)
+    merged = sweep.merge([first, later])
+    assert sorted((r["H"], r["W"]) for r in merged["op"]) == [(64, 64), (96, 96)]  # no duplicate
+    assert len(merged["encoder"]) == 1 and first["op"] == [merged["op"][0]]
+    done = sweep.completeness(merged)
+    assert (done["op"], done["op_planned"]) == (2, 2 * len(sweep.N_GRIDS) * len(sweep.N_GROUPS))
+    with pytest.raises(ValueError, match="batch"):
+        sweep.merge([first, dict(later, plan={"B": 8, "sizes": [[96, 96]]})])
