@@ -141,10 +141,14 @@ def plot_cdfs(per_pair, path):
         for j, (key, label, limit) in enumerate((("rotation", "rotation error (degrees)", 30),
                                                  ("translation", "translation error (cm)", 60))):
             ax = axes[i][j]
+            everything = []
             for method, errs in per_pair[dataset].items():
                 e = np.sort(np.asarray(errs[key]))
+                everything.append(e)
                 ax.plot(e, np.arange(1, len(e) + 1) / len(e), label=method)
-            ax.set_xlim(0, limit)
+            # Up to the largest error seen (easy pairs would otherwise crowd into the left edge).
+            seen = float(np.concatenate(everything).max()) if everything else limit
+            ax.set_xlim(0, min(limit, max(1.0, 1.05 * seen)))
             ax.set_ylim(0, 1)
             ax.set_xlabel(label)
             ax.set_ylabel("share of pairs")
@@ -228,7 +232,7 @@ def run(argv=None):
         f.write(md)
     with open(os.path.join(args.out, "comparison.json"), "w", encoding="utf-8") as f:
         json.dump({"table": table, "ordering": verdict, "args": vars(args), "device": str(device),
-                   "torch": torch.__version__}, f, indent=2)
+                   "torch": torch.__version__, "per_pair": per_pair}, f, indent=2)
     with open(os.path.join(args.out, "runs.json"), "w", encoding="utf-8") as f:
         json.dump(records, f, indent=2)
     plot_cdfs(per_pair, os.path.join(args.out, "error_cdfs.png"))

@@ -25,6 +25,9 @@ def test_toy_comparison_writes_tables_records_and_cdf_plot(tmp_path):
     assert len(trained) == 6 and all(r["steps"] == 1 and r["train_wall_s"] > 0 for r in trained)
     for name in ("comparison.md", "comparison.json", "error_cdfs.png"):
         assert os.path.getsize(os.path.join(out, name)) > 0
+    # Every pair's errors are kept, so the CDFs can be drawn again: 2 seeds x 8 pairs pooled.
+    pooled = json.load(open(os.path.join(out, "comparison.json")))["per_pair"]["synthetic"]
+    assert len(pooled["GAVE"]["rotation"]) == 16 and len(pooled["identity"]["translation"]) == 8
 
 
 def test_unknown_method_is_refused():
