@@ -68,6 +68,8 @@ def run_sweep(args):
     if args.sizes:
         try:
             sizes = [tuple(int(v) for v in hw.split("x")) for hw in args.sizes.split(",")]
+            if any(len(hw) != 2 or min(hw) < 1 for hw in sizes):
+                raise ValueError
         except ValueError:
             sys.exit(f"--sizes: expected HxW[,HxW...], e.g. 480x640, got {args.sizes!r}")
     device = torch.device(args.device)
