@@ -41,10 +41,13 @@ def _parser():
     sw.add_argument("--compile-reference", action="store_true")
     sw.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     sw.add_argument("--sizes", default=None, help="only these op sizes, e.g. 480x640 (a part of the plan)")
+    sw.add_argument("--grids", default=None, help="only these n_grid values in the op part, e.g. 4")
     sw.add_argument("--no-encoder", action="store_true", help="skip the encoder part")
     sw.add_argument("--from-json", nargs="+", default=None, metavar="PATH",
                     help="only write the tables and plots of saved sweeps (e.g. a _partial.json); "
                          "several runs of parts of one plan are merged")
+    sw.add_argument("--stem", default=None,
+                    help="file name stem of what --from-json writes (default: the first file's)")
     return p
 
 
@@ -61,7 +64,7 @@ def run_sweep(args):
         result = sweep.merge(runs)
         result["headline"] = sweep.headline(result["encoder"])
         first = args.from_json[0]
-        stem = os.path.basename(first).removesuffix(".json").removesuffix("_partial")
+        stem = args.stem or os.path.basename(first).removesuffix(".json").removesuffix("_partial")
         _render_sweep(result, args.out or os.path.dirname(os.path.abspath(first)), stem)
         return
     sizes = None
@@ -72,11 +75,21 @@ def run_sweep(args):
                 raise ValueError
         except ValueError:
             sys.exit(f"--sizes: expected HxW[,HxW...], e.g. 480x640, got {args.sizes!r}")
+    grids = None
+    if args.grids:
+        try:
+            grids = [int(v) for v in args.grids.split(",")]
+        except ValueError:
+            grids = None
+        if not grids or any(g not in sweep.N_GRIDS for g in grids):
+            sys.exit(f"--grids: expected n_grid values among {sweep.N_GRIDS}, e.g. 4, got {args.grids!r}")
     device = torch.device(args.device)
     info = system.describe(device)
     stem = f"sweep_{device.type}" + ("_quick" if args.quick else "")
     if sizes or args.no_encoder:  # a part of the plan: its own files (merge them with --from-json)
         stem += "_" + ("-".join(f"{h}x{w}" for h, w in sizes) if sizes else "op")
+    if grids:
+        stem += "_grid" + "-".join(map(str, grids))
     out = args.out or os.path.join(RESULTS, system.machine_slug(info))
 
     def partial(result):  # what a run cut short leaves behind
@@ -86,7 +99,7 @@ def run_sweep(args):
 
     result = sweep.run(device, quick=args.quick, compile_reference=args.compile_reference,
                        progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True), partial=partial,
-                       sizes=sizes, encoder_part=not args.no_encoder)
+                       sizes=sizes, encoder_part=not args.no_encoder, grids=grids)
     result["system"] = info
     _render_sweep(result, out, stem)
     os.remove(os.path.join(out, stem + "_partial.json"))

@@ -6,8 +6,8 @@
 #       single-GPU baseline of the multi-GPU issue) and with --amp, then gave.evaluate on
 #       CUDA; logs, samples/s and peak memory in $OUT/train.log
 #   bash bench/device_train.sh compare ROOT_7SCENES [gave.compare flags]
-#       the GAVE vs UR&R comparison on CUDA into $OUT/compare, plus the float16 weights of
-#       GAVE seed 0 on 7-Scenes
+#       the GAVE vs UR&R comparison on CUDA into $OUT/compare (7-Scenes unless the flags
+#       say --datasets), plus the float16 weights of GAVE seed 0 on 7-Scenes
 set -uo pipefail
 OUT=${OUT:-/tmp/device_out}
 mkdir -p "$OUT"
@@ -36,8 +36,11 @@ case "${1:-}" in
     shift 2
     python3 -m gave.compare --device cuda --datasets 7scenes --7scenes-root "$root" --quiet --workers 12 \
       --runs $runs/compare --out "$OUT/compare" "$@" 2>&1 | tail -40
-    python3 -c "from gave.train import export_weights; export_weights('$runs/compare/7scenes/gave/seed0/last.pt', '$OUT/compare/gave_7scenes_seed0_fp16.pt')" \
-      && ls -la "$OUT/compare"
+    ckpt=$runs/compare/7scenes/gave/seed0/last.pt  # absent when --datasets leaves 7scenes out
+    if [ -f "$ckpt" ]; then
+      python3 -c "from gave.train import export_weights; export_weights('$ckpt', '$OUT/compare/gave_7scenes_seed0_fp16.pt')"
+    fi
+    ls -la "$OUT/compare"
     ;;
   *)
     echo "usage: bash bench/device_train.sh smoke [STEPS] | compare ROOT_7SCENES [flags]" >&2

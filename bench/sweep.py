@@ -31,10 +31,12 @@ def plan(device, quick):
     return {"B": 2, "sizes": SIZES, "encoder_size": 128, "warmup": 1, "repeat": 5}
 
 
-def run(device, quick=False, compile_reference=False, progress=None, partial=None, sizes=None, encoder_part=True):
+def run(device, quick=False, compile_reference=False, progress=None, partial=None, sizes=None, encoder_part=True,
+        grids=None):
     """The sweep, the encoder (the headline) first; `partial(result_so_far)` after each
-    config, so that a run cut short still leaves its measurements. `sizes` and
-    `encoder_part` select a part of the plan (long CPU runs are split; see merge)."""
+    config, so that a run cut short still leaves its measurements. `sizes`, `grids` (the
+    op part's n_grid values) and `encoder_part` select a part of the plan (long CPU runs
+    are split; see merge)."""
     p = plan(device, quick)
     if sizes:
         p["sizes"] = tuple(tuple(hw) for hw in sizes)
@@ -54,7 +56,7 @@ def run(device, quick=False, compile_reference=False, progress=None, partial=Non
             if partial:
                 partial(so_far())
     for H, W in p["sizes"]:
-        for n_grid in N_GRIDS:
+        for n_grid in grids or N_GRIDS:
             for n_group in N_GROUPS:
                 cfg = op_config(n_grid, n_group, H, W, p["B"])
                 if progress:

@@ -37,6 +37,11 @@ def test_quick_sweep_writes_tables_json_and_plot(tmp_path):
     assert set(result["headline"]) == {"native", "reference"}
     assert (tmp_path / "sweep_cpu_quick.png").stat().st_size > 10_000
     assert "n_group 8 vs 16" in (tmp_path / "sweep_cpu_quick.md").read_text()
+    # a saved run renders again, under another name
+    subprocess.run([sys.executable, "-m", "bench", "sweep", "--from-json", str(tmp_path / "sweep_cpu_quick.json"),
+                    "--stem", "again"], check=True, capture_output=True, text=True, timeout=300)
+    assert json.loads((tmp_path / "again.json").read_text())["op"] == result["op"]
+    assert (tmp_path / "again_op.png").stat().st_size > 10_000
 
 
 def test_sweep_parts_merge_into_one_plan():
@@ -56,3 +61,14 @@ def test_sweep_parts_merge_into_one_plan():
     assert (done["op"], done["op_planned"]) == (2, 2 * len(sweep.N_GRIDS) * len(sweep.N_GROUPS))
     with pytest.raises(ValueError, match="batch"):
         sweep.merge([first, dict(later, plan={"B": 8, "sizes": [[96, 96]]})])
+
+
+@pytest.mark.parametrize("flag, value", [("--sizes", "480"), ("--sizes", "0x64"), ("--grids", "5"),
+                                         ("--grids", "four")])
+def test_sweep_refuses_malformed_parts(flag, value):
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-m", "bench", "sweep", flag, value], capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode != 0 and f"{flag}: expected" in run.stderr

@@ -458,8 +458,12 @@ GridGradLayout grid_grad_layout(const SliceShape& s, size_t acc) {
 // taps are (gy, gx); blockIdx.z runs over (image, channel chunk). Each thread sums its
 // channel's contributions to the 2x2 cells (gy..gy+1, gx..gx+1) x ZC depth bins in
 // registers, in pixel order; accum, channel-last (B, GD, GH, GW, Cg), receives += of them.
-template <typename T, typename A, int ZC>
-__global__ void __launch_bounds__(kThreads)
+constexpr int kStageBatch = 8;
+
+// MIN_BLOCKS: resident blocks per SM that the register allocation must allow (2: no
+// spills; 3: a few spilled registers for 50% more warps to hide the gather's latency).
+template <typename T, typename A, int ZC, int MIN_BLOCKS>
+__global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
     backward_grid_kernel(const SliceShape s, const GridGradLayout l, const int px, const int py,
                          const T* __restrict__ guide, const T* __restrict__ input,
                          const T* __restrict__ grad_out, A* __restrict__ accum) {
@@ -525,12 +529,27 @@ __global__ void __launch_bounds__(kThreads)
         s_pix[k] = y * s.W + x;
       }
       __syncthreads();
-      for (int e = threadIdx.x; e < n_stage * count; e += blockDim.x) {
-        const int ch = e / count, k = e - ch * count;
-        if (ch < n_co)
-          s_gout[ch * stride + k] = to_acc<A>(gout_b[ch * HW + s_pix[k]]);
-        else
-          s_in[(ch - n_co) * stride + k] = to_acc<A>(in_b[(ch - n_co) * HW + s_pix[k]]);
+      // The gather, kStageBatch independent loads in flight per thread before their
+      // stores (one at a time left the block waiting on each load's latency).
+      const int total = n_stage * count;
+      for (int e0 = threadIdx.x; e0 < total; e0 += kStageBatch * blockDim.x) {
+        T v[kStageBatch];
+#pragma unroll
+        for (int u = 0; u < kStageBatch; ++u) {
+          const int e = e0 + u * static_cast<int>(blockDim.x);
+          if (e < total) {
+            const int ch = e / count, k = e - ch * count;
+            v[u] = ch < n_co ? gout_b[ch * HW + s_pix[k]] : in_b[(ch - n_co) * HW + s_pix[k]];
+          }
+        }
+#pragma unroll
+        for (int u = 0; u < kStageBatch; ++u) {
+          const int e = e0 + u * static_cast<int>(blockDim.x);
+          if (e < total) {
+            const int ch = e / count, k = e - ch * count;
+            (ch < n_co ? s_gout + ch * stride : s_in + (ch - n_co) * stride)[k] = to_acc<A>(v[u]);
+          }
+        }
       }
       __syncthreads();
       if (active) {
@@ -587,22 +606,31 @@ __global__ void __launch_bounds__(kThreads)
   }
 }
 
+// BILATERAL_SLICE_GRID_BLOCKS_PER_SM picks the grid-gradient kernel's register budget (2 or
+// 3 resident blocks per SM, default 3): a tuning knob for bench.kernels.
+int grid_blocks_per_sm() {
+  static const int blocks = [] {
+    const char* v = std::getenv("BILATERAL_SLICE_GRID_BLOCKS_PER_SM");
+    return v && std::strtol(v, nullptr, 10) == 2 ? 2 : 3;
+  }();
+  return blocks;
+}
+
 template <typename T, typename A, int ZC>
 cudaError_t launch_backward_grid(const SliceShape& s, const GridGradLayout& l, const T* guide,
                                  const T* input, const T* grad_out, A* accum, cudaStream_t stream) {
+  auto kernel = grid_blocks_per_sm() == 2 ? backward_grid_kernel<T, A, ZC, 2> : backward_grid_kernel<T, A, ZC, 3>;
   const size_t smem = l.smem_bytes(sizeof(A));
   cudaError_t e;
   if (smem > 48 * 1024) {  // only for extreme channel counts
-    e = cudaFuncSetAttribute(backward_grid_kernel<T, A, ZC>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                             static_cast<int>(smem));
+    e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(smem));
     if (e != cudaSuccess) return e;
   }
   const int64_t chunks = (s.Cg + l.channels - 1) / l.channels;
   const dim3 blocks(static_cast<unsigned int>((s.GW + 1) / 2), static_cast<unsigned int>((s.GH + 1) / 2),
                     static_cast<unsigned int>(s.B * chunks));
   for (int color = 0; color < 4; ++color) {  // fixed order: (0,0), (1,0), (0,1), (1,1)
-    backward_grid_kernel<T, A, ZC><<<blocks, l.threads(), smem, stream>>>(s, l, color & 1, color >> 1, guide,
-                                                                         input, grad_out, accum);
+    kernel<<<blocks, l.threads(), smem, stream>>>(s, l, color & 1, color >> 1, guide, input, grad_out, accum);
     if ((e = cudaGetLastError()) != cudaSuccess) return e;
   }
   return cudaSuccess;
