@@ -42,6 +42,7 @@ def run(device, quick=False, compile_reference=False, progress=None, partial=Non
         p["sizes"] = tuple(tuple(hw) for hw in sizes)
     if not encoder_part:
         p["encoder_size"] = None
+    p["grids"] = list(grids) if grids else None  # None: every n_grid
     op_rows, enc_rows = [], []
 
     def so_far():
@@ -83,16 +84,22 @@ def merge(results):
         out["op"] += [r for r in other["op"] if (r["n_grid"], r["n_group"], r["H"], r["W"], r["backend"]) not in have_op]
         out["encoder"] += [r for r in other["encoder"] if (r["n_grid"], r["n_group"], r["backend"]) not in have_enc]
         out["plan"]["sizes"] += [list(hw) for hw in other["plan"]["sizes"] if list(hw) not in out["plan"]["sizes"]]
+        grids = (out["plan"].get("grids"), other["plan"].get("grids"))
+        out["plan"]["grids"] = None if None in grids else sorted(set(grids[0]) | set(grids[1]))
+        out["plan"]["encoder_size"] = out["plan"].get("encoder_size") or other["plan"].get("encoder_size")
     return out
 
 
 def completeness(result):
     """How much of the plan a result holds (a partial one, cut short, holds less)."""
-    sizes = {tuple(hw) for hw in result["plan"]["sizes"]}
+    plan = result["plan"]
+    sizes = {tuple(hw) for hw in plan["sizes"]}
+    grids = plan.get("grids") or N_GRIDS
     op_done = {(r["n_grid"], r["n_group"], r["H"], r["W"]) for r in result["op"]}
     enc_done = {(r["n_grid"], r["n_group"]) for r in result["encoder"]}
-    return {"op": len(op_done), "op_planned": len(N_GRIDS) * len(N_GROUPS) * len(sizes),
-            "encoder": len(enc_done), "encoder_planned": len(N_GRIDS) * len(N_GROUPS)}
+    enc_planned = len(N_GRIDS) * len(N_GROUPS) if plan.get("encoder_size", 1) else 0
+    return {"op": len(op_done), "op_planned": len(grids) * len(N_GROUPS) * len(sizes),
+            "encoder": len(enc_done), "encoder_planned": enc_planned}
 
 
 # (name, (n_grid, n_group)) of the settings compared with BASE

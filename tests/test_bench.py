@@ -61,6 +61,14 @@ def test_sweep_parts_merge_into_one_plan():
     assert (done["op"], done["op_planned"]) == (2, 2 * len(sweep.N_GRIDS) * len(sweep.N_GROUPS))
     with pytest.raises(ValueError, match="batch"):
         sweep.merge([first, dict(later, plan={"B": 8, "sizes": [[96, 96]]})])
+    # a part of some n_grid values only, without the encoder, is complete on its own
+    grid4 = dict(later, plan={"B": 2, "sizes": [[96, 96]], "grids": [4], "encoder_size": None},
+                 op=[{"n_grid": 4, "n_group": g, "H": 96, "W": 96, "backend": "native"} for g in sweep.N_GROUPS])
+    done = sweep.completeness(grid4)
+    assert (done["op"], done["op_planned"], done["encoder_planned"]) == (3, 3, 0)
+    merged = sweep.merge([dict(first, plan=dict(first["plan"], encoder_size=64)), grid4])
+    assert merged["plan"]["grids"] is None and merged["plan"]["encoder_size"] == 64
+    assert sweep.merge([grid4, grid4])["plan"]["grids"] == [4]
 
 
 @pytest.mark.parametrize("flag, value", [("--sizes", "480"), ("--sizes", "0x64"), ("--grids", "5"),
