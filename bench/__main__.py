@@ -17,6 +17,30 @@ import sys
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
 
+def _sizes(text):
+    """--sizes: HxW[,HxW...], positive."""
+    try:
+        sizes = [tuple(int(v) for v in hw.split("x")) for hw in text.split(",")]
+        if all(len(hw) == 2 and min(hw) >= 1 for hw in sizes):
+            return sizes
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"expected HxW[,HxW...], e.g. 480x640, got {text!r}")
+
+
+def _grids(text):
+    """--grids: n_grid values of the sweep's plan."""
+    from .sweep import N_GRIDS
+
+    try:
+        grids = [int(v) for v in text.split(",")]
+        if all(g in N_GRIDS for g in grids):
+            return grids
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"expected n_grid values among {N_GRIDS}, e.g. 4, got {text!r}")
+
+
 def _parser():
     p = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -40,8 +64,9 @@ def _parser():
     sw.add_argument("--quick", action="store_true", help="tiny sizes, a couple of minutes on a CPU")
     sw.add_argument("--compile-reference", action="store_true")
     sw.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
-    sw.add_argument("--sizes", default=None, help="only these op sizes, e.g. 480x640 (a part of the plan)")
-    sw.add_argument("--grids", default=None, help="only these n_grid values in the op part, e.g. 4")
+    sw.add_argument("--sizes", type=_sizes, default=None,
+                    help="only these op sizes, e.g. 480x640 (a part of the plan)")
+    sw.add_argument("--grids", type=_grids, default=None, help="only these n_grid values in the op part, e.g. 4")
     sw.add_argument("--no-encoder", action="store_true", help="skip the encoder part")
     sw.add_argument("--from-json", nargs="+", default=None, metavar="PATH",
                     help="only write the tables and plots of saved sweeps (e.g. a _partial.json); "
@@ -67,22 +92,7 @@ def run_sweep(args):
         stem = args.stem or os.path.basename(first).removesuffix(".json").removesuffix("_partial")
         _render_sweep(result, args.out or os.path.dirname(os.path.abspath(first)), stem)
         return
-    sizes = None
-    if args.sizes:
-        try:
-            sizes = [tuple(int(v) for v in hw.split("x")) for hw in args.sizes.split(",")]
-            if any(len(hw) != 2 or min(hw) < 1 for hw in sizes):
-                raise ValueError
-        except ValueError:
-            sys.exit(f"--sizes: expected HxW[,HxW...], e.g. 480x640, got {args.sizes!r}")
-    grids = None
-    if args.grids:
-        try:
-            grids = [int(v) for v in args.grids.split(",")]
-        except ValueError:
-            grids = None
-        if not grids or any(g not in sweep.N_GRIDS for g in grids):
-            sys.exit(f"--grids: expected n_grid values among {sweep.N_GRIDS}, e.g. 4, got {args.grids!r}")
+    sizes, grids = args.sizes, args.grids
     device = torch.device(args.device)
     info = system.describe(device)
     stem = f"sweep_{device.type}" + ("_quick" if args.quick else "")

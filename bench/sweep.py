@@ -79,10 +79,10 @@ def merge(results):
     for other in results[1:]:
         if other["plan"]["B"] != out["plan"]["B"] or other["system"].get("gpu") != out["system"].get("gpu"):
             raise ValueError("merge: the runs differ in batch size or device")
-        have_op = {(r["n_grid"], r["n_group"], r["H"], r["W"], r["backend"]) for r in out["op"]}
-        have_enc = {(r["n_grid"], r["n_group"], r["backend"]) for r in out["encoder"]}
-        out["op"] += [r for r in other["op"] if (r["n_grid"], r["n_group"], r["H"], r["W"], r["backend"]) not in have_op]
-        out["encoder"] += [r for r in other["encoder"] if (r["n_grid"], r["n_group"], r["backend"]) not in have_enc]
+        for part, key in (("op", lambda r: (r["n_grid"], r["n_group"], r["H"], r["W"], r["backend"])),
+                          ("encoder", lambda r: (r["n_grid"], r["n_group"], r["backend"]))):
+            have = {key(r) for r in out[part]}
+            out[part] += [r for r in other[part] if key(r) not in have]
         out["plan"]["sizes"] += [list(hw) for hw in other["plan"]["sizes"] if list(hw) not in out["plan"]["sizes"]]
         grids = (out["plan"].get("grids"), other["plan"].get("grids"))
         out["plan"]["grids"] = None if None in grids else sorted(set(grids[0]) | set(grids[1]))
