@@ -111,6 +111,21 @@ def test_specialised_group_shapes_match_reference(backend, device, kin, off, mod
     assert_matches_reference(backend, device, case, torch.float64, 1e-9)
 
 
+# The grid gradient's blocks sweep segments of a cell column, carrying the next row's sums
+# in registers, and aim at about 1024 blocks in all (kGridGradBlocks): B*GW = 512 columns
+# give segments of 4 rows (the last one shorter), 1100 columns one segment of every row,
+# and the small shapes above segments of one row. Both group layouts: one thread group
+# per channel chunk (LLT) and several splitting the pixels (HDRNet's 12 channels).
+@pytest.mark.parametrize("backend, device", CUDA_NATIVE)
+@pytest.mark.parametrize("B, GH, GW, H, W", [(2, 7, 256, 30, 512), (1, 5, 1100, 11, 1100)])
+@pytest.mark.parametrize("groups, kin, kout, off, mode", [(2, 4, 2, False, "llt"), (1, 3, 3, True, "hdrnet")])
+def test_grid_gradient_across_segments_matches_reference(backend, device, B, GH, GW, H, W, groups,
+                                                         kin, kout, off, mode):
+    case = dict(B=B, groups=groups, kin=kin, kout=kout, has_offset=off, mode=mode, GD=3, GH=GH,
+                GW=GW, H=H, W=W, guide_range=(-0.2, 1.2), seed=GW)
+    assert_matches_reference(backend, device, case, torch.float64, 1e-9)
+
+
 @pytest.mark.parametrize("backend, device", CUDA_NATIVE)
 def test_channel_last_grid_view_at_an_odd_offset(backend, device):
     # A caller's grid that is already channel-last in memory but starts one float into

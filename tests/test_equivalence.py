@@ -24,3 +24,14 @@ def test_float64_matches_reference(backend, device, case):
 @given(case=op_cases())
 def test_float32_matches_reference(backend, device, case):
     assert_matches_reference(backend, device, case, torch.float32, tol=2e-5)
+
+
+# Deeper grids than the drawn ones (GD <= 8): the grid-gradient kernels sum a bounded
+# number of depth bins in registers per pass over the pixels (8 for Warp, up to 8 for
+# CUDA), so these take two and three passes, the last one partial.
+@pytest.mark.parametrize("backend, device", FUSED)
+@pytest.mark.parametrize("GD, mode", [(9, "llt"), (17, "hdrnet"), (16, "llt")])
+def test_deep_grids_match_reference(backend, device, GD, mode):
+    case = dict(B=2, groups=2, kin=2, kout=2, has_offset=True, mode=mode, GD=GD, GH=3, GW=4,
+                H=13, W=17, guide_range=(-0.2, 1.2), seed=GD)
+    assert_matches_reference(backend, device, case, torch.float64, tol=1e-12)

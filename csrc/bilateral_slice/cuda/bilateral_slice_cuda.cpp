@@ -38,17 +38,28 @@ typename KernelType<scalar_t>::type* mutable_ptr(at::Tensor& t) {
                    : nullptr;
 }
 
+// The kernels' channel-last grid: a caller's channel-last grid as it is, a contiguous one
+// through the tiled transpose kernel, anything else through torch's copy.
+template <typename scalar_t>
+at::Tensor channel_last_grid_cuda(const at::Tensor& grid, const SliceShape& s, cudaStream_t stream) {
+  const auto view = grid.permute({0, 2, 3, 4, 1});
+  if (view.is_contiguous() || !grid.is_contiguous()) return view.contiguous();
+  auto grid_cl = at::empty(view.sizes(), grid.options());
+  C10_CUDA_CHECK(cuda::channel_last_grid(s, ptr<scalar_t>(grid), mutable_ptr<scalar_t>(grid_cl), stream));
+  return grid_cl;
+}
+
 at::Tensor forward_cuda(const at::Tensor& grid, const at::Tensor& guide, const at::Tensor& input,
                         int64_t groups, bool has_offset, const std::string& mode) {
   const SliceShape s = make_shape(grid, guide, input, groups, has_offset, mode);
   const c10::cuda::CUDAGuard guard(input.device());
   auto out = at::empty({s.B, s.Cout, s.H, s.W}, input.options());
   if (s.B == 0) return out;
-  const auto grid_cl = channel_last_grid(grid);
   const auto guide_c = guide.contiguous(), input_c = input.contiguous();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(),
                                   "bilateral_slice_forward_cuda", [&] {
+    const auto grid_cl = channel_last_grid_cuda<scalar_t>(grid, s, stream);
     C10_CUDA_CHECK(cuda::forward(s, ptr<scalar_t>(grid_cl), ptr<scalar_t>(guide_c),
                                  ptr<scalar_t>(input_c), mutable_ptr<scalar_t>(out), stream));
   });
@@ -59,13 +70,7 @@ Grads backward_cuda(const at::Tensor& grad_output, const at::Tensor& grid, const
                     const at::Tensor& input, int64_t groups, bool has_offset,
                     const std::string& mode, std::array<bool, 3> output_mask) {
   const SliceShape s = make_shape(grid, guide, input, groups, has_offset, mode);
-  TORCH_CHECK(grad_output.dim() == 4 && grad_output.size(0) == s.B &&
-                  grad_output.size(1) == s.Cout && grad_output.size(2) == s.H &&
-                  grad_output.size(3) == s.W,
-              "bilateral_slice: grad_output must be (", s.B, ", ", s.Cout, ", ", s.H, ", ", s.W,
-              "), got ", grad_output.sizes());
-  TORCH_CHECK(grad_output.device() == input.device(),
-              "bilateral_slice: grad_output must be on the inputs' device");
+  check_grad_output(grad_output, input, s);
   const c10::cuda::CUDAGuard guard(input.device());
   auto grad_grid = at::empty(output_mask[0] ? grid.sizes() : at::IntArrayRef{0}, input.options());
   auto grad_guide = at::empty(output_mask[1] ? guide.sizes() : at::IntArrayRef{0}, input.options());
@@ -77,7 +82,7 @@ Grads backward_cuda(const at::Tensor& grad_output, const at::Tensor& grid, const
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(),
                                   "bilateral_slice_backward_cuda", [&] {
     if (output_mask[1] || output_mask[2]) {
-      const auto grid_cl = channel_last_grid(grid);
+      const auto grid_cl = channel_last_grid_cuda<scalar_t>(grid, s, stream);
       C10_CUDA_CHECK(cuda::backward_pixels(
           s, ptr<scalar_t>(grid_cl), ptr<scalar_t>(guide_c), ptr<scalar_t>(input_c),
           ptr<scalar_t>(gout_c), mutable_ptr<scalar_t>(grad_input),
@@ -87,12 +92,10 @@ Grads backward_cuda(const at::Tensor& grad_output, const at::Tensor& grid, const
       using kernel_t = typename KernelType<scalar_t>::type;
       using acc_t = std::conditional_t<std::is_same_v<scalar_t, double>, double, float>;
       const auto acc_dtype = std::is_same_v<acc_t, double> ? at::kDouble : at::kFloat;
-      auto accum = at::empty({s.B, s.GD, s.GH, s.GW, s.Cg}, input.options().dtype(acc_dtype));
-      const cudaError_t err = cuda::backward_grid<kernel_t, acc_t>(
+      auto work = at::empty({cuda::backward_grid_workspace<acc_t>(s)}, input.options().dtype(acc_dtype));
+      C10_CUDA_CHECK((cuda::backward_grid<kernel_t, acc_t>(
           s, ptr<scalar_t>(guide_c), ptr<scalar_t>(input_c), ptr<scalar_t>(gout_c),
-          accum.mutable_data_ptr<acc_t>(), stream);
-      C10_CUDA_CHECK(err);
-      grad_grid.copy_(accum.permute({0, 4, 1, 2, 3}));  // to (B, Cg, GD, GH, GW) and T
+          work.mutable_data_ptr<acc_t>(), mutable_ptr<scalar_t>(grad_grid), stream)));
     }
   });
   return {grad_grid, grad_guide, grad_input};

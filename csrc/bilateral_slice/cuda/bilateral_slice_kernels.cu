@@ -8,13 +8,15 @@
 // grid copy, read with 16-byte loads where type and channel count allow (VEC = 4
 // floats); coefficients live in registers only. No integer division in the loops.
 //
-// Grid gradient: one block per cell (gy, gx) takes the pixels whose lower taps are
-// (gy, gx), so each pixel is visited once; each thread owns one grid channel and sums,
-// in registers and in pixel order, its contributions to the 2x2 cells (gy..gy+1,
-// gx..gx+1) times the depth bins (no atomics). Cells are then added into the gradient
-// in four launches, one per parity class of (gy, gx): blocks of one launch touch
-// disjoint cells, and every cell receives its four contributions in the same order.
-// The same bits every run.
+// Grid gradient: a block sweeps the cell rows of one segment of one cell column gx and
+// takes, row by row, the pixels whose lower taps are (gy, gx), so each pixel is visited
+// once; each thread owns one grid channel and sums, in registers and in pixel order, its
+// contributions to the 2x2 cells (gy..gy+1, gx..gx+1) times the depth bins. A row is
+// complete once the next row's pixels are in (the sums for gy + 1 are carried in
+// registers), and is written once into a workspace of two sides per cell (what the
+// cell's own column and its left neighbour add); a small kernel sums the sides and the
+// segment boundaries' carried rows in a fixed order while transposing into grad_grid's
+// layout. No atomics, no read-modify-write: the same bits every run.
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
 
@@ -416,7 +418,7 @@ struct GridGradLayout {
   size_t smem_bytes(size_t acc) const {
     const size_t stage = size_t(pixels) * sizeof(int64_t) +
                          (size_t(pixels) * (4 + zc) + size_t(stage_co + stage_ci) * (pixels + 1)) * acc;
-    const size_t reduce = parts > 1 ? size_t(parts) * 4 * zc * channels * acc : 0;
+    const size_t reduce = parts > 1 ? size_t(parts) * 2 * zc * channels * acc : 0;
     return std::max(stage, reduce);
   }
 };
@@ -454,22 +456,65 @@ GridGradLayout grid_grad_layout(const SliceShape& s, size_t acc) {
   return l;
 }
 
-// One block: cell (gy, gx) = (2*blockIdx.y + py, 2*blockIdx.x + px), the pixels whose lower
-// taps are (gy, gx); blockIdx.z runs over (image, channel chunk). Each thread sums its
-// channel's contributions to the 2x2 cells (gy..gy+1, gx..gx+1) x ZC depth bins in
-// registers, in pixel order; accum, channel-last (B, GD, GH, GW, Cg), receives += of them.
+// How the grid gradient's blocks split the cell rows: each block sweeps rows_per_seg cell
+// rows of one cell column; nseg segments cover GH.
+struct GridGradSplit {
+  int64_t rows_per_seg, nseg;
+};
+
+// Segments enough for about kGridGradBlocks blocks in all (fewer, longer segments carry
+// more of the sums in registers; more give the GPU enough blocks to fill it).
+constexpr int64_t kGridGradBlocks = 1024;
+
+GridGradSplit grid_grad_split(const SliceShape& s, const GridGradLayout& l) {
+  const int64_t chunks = (s.Cg + l.channels - 1) / l.channels;
+  const int64_t columns = std::max<int64_t>(1, s.GW * s.B * chunks);
+  const int64_t wanted = std::min<int64_t>(s.GH, (kGridGradBlocks + columns - 1) / columns);
+  const int64_t rows = (s.GH + wanted - 1) / wanted;
+  return {rows, (s.GH + rows - 1) / rows};
+}
+
+// Workspace layout (accumulator type, channel-last like the sums): the two x sides of
+// every cell, part[side][B][GD][GH][GW][Cg], then the segments' carried last rows,
+// spill[side][seg][B][GD][GW][Cg]. Side 0 holds what the pixels of the cell's own column
+// add to it, side 1 what the column on its left adds; a segment's spill row is the first
+// row of the next segment.
+struct GridGradWorkspace {
+  int64_t part_side, spill_side, spill_seg;  // element strides
+  GridGradWorkspace(const SliceShape& s, const GridGradSplit& sp)
+      : part_side(s.B * s.GD * s.GH * s.GW * s.Cg),
+        spill_side(sp.nseg * s.B * s.GD * s.GW * s.Cg),
+        spill_seg(s.B * s.GD * s.GW * s.Cg) {}
+  int64_t elements() const { return 2 * part_side + 2 * spill_side; }
+  BS_HOST_DEVICE int64_t part(const SliceShape& s, int side, int64_t b, int64_t z, int64_t gy,
+                              int64_t gx) const {
+    return side * part_side + (((b * s.GD + z) * s.GH + gy) * s.GW + gx) * s.Cg;
+  }
+  BS_HOST_DEVICE int64_t spill(const SliceShape& s, int side, int64_t seg, int64_t b, int64_t z,
+                               int64_t gx) const {
+    return 2 * part_side + side * spill_side + seg * spill_seg + ((b * s.GD + z) * s.GW + gx) * s.Cg;
+  }
+};
+
+// One block: cell column gx = blockIdx.x, the cell rows of segment blockIdx.y, and
+// blockIdx.z over (image, channel chunk). Row by row it takes the pixels whose lower taps
+// are (gy, gx); each thread sums its channel's contributions to the cells (gy..gy+1,
+// gx..gx+1) x ZC depth bins in registers, in pixel order. Row gy is then complete (its
+// other contributions came from row gy-1's pixels, carried in registers): it is written
+// once, no read-modify-write and no atomics, into side 0 (cell gx) and side 1 (cell
+// gx+1) of the workspace; the carry past the segment's last row goes to its spill row.
 constexpr int kStageBatch = 8;
 
 // MIN_BLOCKS: resident blocks per SM that the register allocation must allow (2: no
 // spills; 3: a few spilled registers for 50% more warps to hide the gather's latency).
 template <typename T, typename A, int ZC, int MIN_BLOCKS>
 __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
-    backward_grid_kernel(const SliceShape s, const GridGradLayout l, const int px, const int py,
-                         const T* __restrict__ guide, const T* __restrict__ input,
-                         const T* __restrict__ grad_out, A* __restrict__ accum) {
-  const int64_t gx = 2 * static_cast<int64_t>(blockIdx.x) + px;
-  const int64_t gy = 2 * static_cast<int64_t>(blockIdx.y) + py;
-  if (gx >= s.GW || gy >= s.GH) return;  // uniform over the block
+    backward_grid_kernel(const SliceShape s, const GridGradLayout l, const GridGradSplit sp,
+                         const GridGradWorkspace ws, const T* __restrict__ guide,
+                         const T* __restrict__ input, const T* __restrict__ grad_out,
+                         A* __restrict__ work) {
+  const int64_t gx = blockIdx.x, seg = blockIdx.y;
+  const int64_t gy_begin = seg * sp.rows_per_seg, gy_end = min(s.GH, gy_begin + sp.rows_per_seg);
   const int64_t chunks = (s.Cg + l.channels - 1) / l.channels;
   const int64_t b = blockIdx.z / chunks, c_begin = (blockIdx.z - b * chunks) * l.channels;
   const int n_ch = static_cast<int>(min(static_cast<int64_t>(l.channels), s.Cg - c_begin));
@@ -482,7 +527,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
   A* s_wz = s_wxy + 4 * P;                                // [P][ZC depth bins]
   A* s_gout = s_wz + ZC * P;                              // [n_co][stride]
   A* s_in = s_gout + l.stage_co * stride;                 // [n_ci][stride]
-  A* s_red = reinterpret_cast<A*>(smem_raw);              // [part][cell][bin][CC], at the end
+  A* s_red = reinterpret_cast<A*>(smem_raw);              // [part][side][bin][CC], aliased
 
   const int part = threadIdx.x / CC, cl = threadIdx.x - part * CC;
   const bool active = cl < n_ch;
@@ -492,9 +537,8 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
   const int row_out = static_cast<int>(co - cc.co_lo);
   const int row_in = static_cast<int>((co / s.kout) * s.kin + (is_input ? i : 0) - cc.ci_lo);
 
-  const int64_t ya = first_pixel_from_cell<A>(gy, s.H, s.GH), yb = first_pixel_from_cell<A>(gy + 1, s.H, s.GH);
   const int64_t xa = first_pixel_from_cell<A>(gx, s.W, s.GW), xb = first_pixel_from_cell<A>(gx + 1, s.W, s.GW);
-  const int64_t width = xb - xa, n = (yb - ya) * width;
+  const int64_t width = xb - xa;
   const int64_t HW = s.H * s.W;
   const T* guide_b = guide + b * HW;
   const T* gout_b = grad_out + (b * s.Cout + cc.co_lo) * HW;
@@ -502,108 +546,185 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
   const int n_stage = static_cast<int>(cc.n_co + cc.n_ci), n_co = static_cast<int>(cc.n_co);
 
   for (int64_t z_begin = 0; z_begin < s.GD; z_begin += ZC) {
-    A acc[4][ZC];
+    // sums[row][side][bin]: row 0 is the current cell row gy, row 1 the next (gy + 1).
+    A sums[2][2][ZC];
 #pragma unroll
-    for (int cell = 0; cell < 4; ++cell)
+    for (int r = 0; r < 2; ++r)
 #pragma unroll
-      for (int j = 0; j < ZC; ++j) acc[cell][j] = A(0);
-    for (int64_t base = 0; base < n; base += P) {
-      const int count = static_cast<int>(min(static_cast<int64_t>(P), n - base));
-      __syncthreads();  // the previous round (or pass) fully consumed
-      for (int k = threadIdx.x; k < count; k += blockDim.x) {
-        const int64_t q = base + k, y = ya + q / width, x = xa + q % width;
-        const Taps<A> ty = spatial_taps<A>(y, s.H, s.GH), tx = spatial_taps<A>(x, s.W, s.GW);
-        const Taps<A> tz = depth_taps<A>(to_acc<A>(guide_b[y * s.W + x]), s.GD, s.llt);
-        // Cell (sy, sx) is (gy + sy, gx + sx); taps clamped onto one cell add up.
-        const A wy0 = ty.w0 + (ty.i1 == gy ? ty.w1 : A(0)), wy1 = ty.i1 == gy ? A(0) : ty.w1;
-        const A wx0 = tx.w0 + (tx.i1 == gx ? tx.w1 : A(0)), wx1 = tx.i1 == gx ? A(0) : tx.w1;
-        A* w = s_wxy + 4 * k;
-        w[0] = wy0 * wx0;
-        w[1] = wy0 * wx1;
-        w[2] = wy1 * wx0;
-        w[3] = wy1 * wx1;
-        A* wz = s_wz + ZC * k;
+      for (int side = 0; side < 2; ++side)
 #pragma unroll
-        for (int j = 0; j < ZC; ++j)
-          wz[j] = (tz.i0 == z_begin + j ? tz.w0 : A(0)) + (tz.i1 == z_begin + j ? tz.w1 : A(0));
-        s_pix[k] = y * s.W + x;
-      }
-      __syncthreads();
-      // The gather, kStageBatch independent loads in flight per thread before their
-      // stores (one at a time left the block waiting on each load's latency).
-      const int total = n_stage * count;
-      for (int e0 = threadIdx.x; e0 < total; e0 += kStageBatch * blockDim.x) {
-        T v[kStageBatch];
+        for (int j = 0; j < ZC; ++j) sums[r][side][j] = A(0);
+
+    // Stores row 0 of the sums at dest(side, bin) (the element offset of channel c_begin,
+    // or -1 for a cell outside the grid) and moves row 1 into row 0. With several parts,
+    // their fixed-order sum.
+    auto flush = [&](auto dest) {
+      if (l.parts == 1) {
+        if (active) {
 #pragma unroll
-        for (int u = 0; u < kStageBatch; ++u) {
-          const int e = e0 + u * static_cast<int>(blockDim.x);
-          if (e < total) {
-            const int ch = e / count, k = e - ch * count;
-            v[u] = ch < n_co ? gout_b[ch * HW + s_pix[k]] : in_b[(ch - n_co) * HW + s_pix[k]];
+          for (int side = 0; side < 2; ++side) {
+#pragma unroll
+            for (int j = 0; j < ZC; ++j) {
+              const int64_t d = dest(side, j);
+              if (d >= 0) work[d + cl] = sums[0][side][j];
+            }
           }
         }
+      } else {
+        __syncthreads();  // staging buffers free: reuse them for the parts' sums
+        if (active) {
 #pragma unroll
-        for (int u = 0; u < kStageBatch; ++u) {
-          const int e = e0 + u * static_cast<int>(blockDim.x);
-          if (e < total) {
-            const int ch = e / count, k = e - ch * count;
-            (ch < n_co ? s_gout + ch * stride : s_in + (ch - n_co) * stride)[k] = to_acc<A>(v[u]);
+          for (int side = 0; side < 2; ++side)
+#pragma unroll
+            for (int j = 0; j < ZC; ++j) s_red[((part * 2 + side) * ZC + j) * CC + cl] = sums[0][side][j];
+        }
+        __syncthreads();
+        for (int k = threadIdx.x; k < 2 * ZC * n_ch; k += blockDim.x) {
+          const int side = k / (ZC * n_ch), rest = k - side * ZC * n_ch;
+          const int j = rest / n_ch, ch = rest - j * n_ch;
+          const int64_t d = dest(side, j);
+          if (d < 0) continue;
+          A sum = A(0);
+          for (int pt = 0; pt < l.parts; ++pt) sum += s_red[((pt * 2 + side) * ZC + j) * CC + ch];
+          work[d + j * s.GH * s.GW * s.Cg + ch] = sum;
+        }
+      }
+#pragma unroll
+      for (int side = 0; side < 2; ++side)
+#pragma unroll
+        for (int j = 0; j < ZC; ++j) {
+          sums[0][side][j] = sums[1][side][j];
+          sums[1][side][j] = A(0);
+        }
+    };
+
+    for (int64_t gy = gy_begin; gy < gy_end; ++gy) {
+      const int64_t ya = first_pixel_from_cell<A>(gy, s.H, s.GH), yb = first_pixel_from_cell<A>(gy + 1, s.H, s.GH);
+      const int64_t n = (yb - ya) * width;
+      for (int64_t base = 0; base < n; base += P) {
+        const int count = static_cast<int>(min(static_cast<int64_t>(P), n - base));
+        __syncthreads();  // the previous round (or reduction) fully consumed
+        for (int k = threadIdx.x; k < count; k += blockDim.x) {
+          const int64_t q = base + k, y = ya + q / width, x = xa + q % width;
+          const Taps<A> ty = spatial_taps<A>(y, s.H, s.GH), tx = spatial_taps<A>(x, s.W, s.GW);
+          const Taps<A> tz = depth_taps<A>(to_acc<A>(guide_b[y * s.W + x]), s.GD, s.llt);
+          // Cell (sy, sx) is (gy + sy, gx + sx); taps clamped onto one cell add up.
+          const A wy0 = ty.w0 + (ty.i1 == gy ? ty.w1 : A(0)), wy1 = ty.i1 == gy ? A(0) : ty.w1;
+          const A wx0 = tx.w0 + (tx.i1 == gx ? tx.w1 : A(0)), wx1 = tx.i1 == gx ? A(0) : tx.w1;
+          A* w = s_wxy + 4 * k;
+          w[0] = wy0 * wx0;
+          w[1] = wy0 * wx1;
+          w[2] = wy1 * wx0;
+          w[3] = wy1 * wx1;
+          A* wz = s_wz + ZC * k;
+#pragma unroll
+          for (int j = 0; j < ZC; ++j)
+            wz[j] = (tz.i0 == z_begin + j ? tz.w0 : A(0)) + (tz.i1 == z_begin + j ? tz.w1 : A(0));
+          s_pix[k] = y * s.W + x;
+        }
+        __syncthreads();
+        // The gather, kStageBatch independent loads in flight per thread before their
+        // stores (one at a time left the block waiting on each load's latency).
+        const int total = n_stage * count;
+        for (int e0 = threadIdx.x; e0 < total; e0 += kStageBatch * blockDim.x) {
+          T v[kStageBatch];
+#pragma unroll
+          for (int u = 0; u < kStageBatch; ++u) {
+            const int e = e0 + u * static_cast<int>(blockDim.x);
+            if (e < total) {
+              const int ch = e / count, k = e - ch * count;
+              v[u] = ch < n_co ? gout_b[ch * HW + s_pix[k]] : in_b[(ch - n_co) * HW + s_pix[k]];
+            }
+          }
+#pragma unroll
+          for (int u = 0; u < kStageBatch; ++u) {
+            const int e = e0 + u * static_cast<int>(blockDim.x);
+            if (e < total) {
+              const int ch = e / count, k = e - ch * count;
+              (ch < n_co ? s_gout + ch * stride : s_in + (ch - n_co) * stride)[k] = to_acc<A>(v[u]);
+            }
+          }
+        }
+        __syncthreads();
+        if (active) {
+          const A* gorow = s_gout + row_out * stride;
+          const A* inrow = s_in + row_in * stride;
+          for (int k = part; k < count; k += l.parts) {
+            const A d = gorow[k] * (is_input ? inrow[k] : A(1));
+            A w4[4], wz[ZC];
+            load_run<4, true>(s_wxy + 4 * k, w4);  // broadcast: one pixel for the whole part
+            load_run<ZC, true>(s_wz + ZC * k, wz);
+#pragma unroll
+            for (int cell = 0; cell < 4; ++cell) w4[cell] *= d;
+#pragma unroll
+            for (int cell = 0; cell < 4; ++cell)
+#pragma unroll
+              for (int j = 0; j < ZC; ++j) sums[cell / 2][cell % 2][j] += w4[cell] * wz[j];
           }
         }
       }
-      __syncthreads();
-      if (active) {
-        const A* gorow = s_gout + row_out * stride;
-        const A* inrow = s_in + row_in * stride;
-        for (int k = part; k < count; k += l.parts) {
-          const A d = gorow[k] * (is_input ? inrow[k] : A(1));
-          A ws[4], wz[ZC];
-          load_run<4, true>(s_wxy + 4 * k, ws);  // broadcast: one pixel for the whole part
-          load_run<ZC, true>(s_wz + ZC * k, wz);
-#pragma unroll
-          for (int cell = 0; cell < 4; ++cell) ws[cell] *= d;
-#pragma unroll
-          for (int cell = 0; cell < 4; ++cell)
-#pragma unroll
-            for (int j = 0; j < ZC; ++j) acc[cell][j] += ws[cell] * wz[j];
-        }
-      }
+      flush([&](int side, int j) -> int64_t {
+        const int64_t z = z_begin + j;
+        return gx + side < s.GW && z < s.GD ? ws.part(s, side, b, z, gy, gx + side) + c_begin : -1;
+      });
     }
-    // Add the pass's sums into the four cells (channel-last: consecutive threads add into
-    // consecutive addresses); with several parts, first their fixed-order sum.
-    if (l.parts == 1) {
-      if (active) {
-#pragma unroll
-        for (int cell = 0; cell < 4; ++cell) {
-          const int64_t cy = gy + cell / 2, cx = gx + cell % 2;
-          if (cy >= s.GH || cx >= s.GW) continue;
-#pragma unroll
-          for (int j = 0; j < ZC; ++j) {
-            const int64_t z = z_begin + j;
-            if (z < s.GD) accum[(((b * s.GD + z) * s.GH + cy) * s.GW + cx) * s.Cg + c] += acc[cell][j];
-          }
-        }
-      }
-      continue;
-    }
-    __syncthreads();  // staging buffers free: reuse them for the parts' sums
-    if (active) {
-#pragma unroll
-      for (int cell = 0; cell < 4; ++cell)
-#pragma unroll
-        for (int j = 0; j < ZC; ++j) s_red[((part * 4 + cell) * ZC + j) * CC + cl] = acc[cell][j];
-    }
-    __syncthreads();
-    for (int k = threadIdx.x; k < 4 * ZC * n_ch; k += blockDim.x) {
-      const int cell = k / (ZC * n_ch), rest = k - cell * ZC * n_ch;
-      const int j = rest / n_ch, ch = rest - j * n_ch;
-      const int64_t cy = gy + cell / 2, cx = gx + cell % 2, z = z_begin + j;
-      if (cy >= s.GH || cx >= s.GW || z >= s.GD) continue;
-      A sum = A(0);
-      for (int pt = 0; pt < l.parts; ++pt) sum += s_red[((pt * 4 + cell) * ZC + j) * CC + ch];
-      accum[(((b * s.GD + z) * s.GH + cy) * s.GW + cx) * s.Cg + c_begin + ch] += sum;
-    }
+    // The carry into the next segment's first row (zero past the grid's last row: taps
+    // there clamp onto the last row).
+    if (gy_end < s.GH)
+      flush([&](int side, int j) -> int64_t {
+        const int64_t z = z_begin + j;
+        return gx + side < s.GW && z < s.GD ? ws.spill(s, side, seg, b, z, gx + side) + c_begin : -1;
+      });
   }
+}
+
+// grad_grid (B, Cg, GD, GH, GW) in T from the workspace: each cell's sides and, on a
+// segment's first row, the previous segment's spill, summed in that fixed order; a
+// 32x32 tile transposes channel-last into the grid's layout (both sides coalesced).
+template <typename T, typename A>
+__global__ void __launch_bounds__(kTileX * kTileY)
+    grid_grad_finish_kernel(const SliceShape s, const GridGradSplit sp, const GridGradWorkspace ws,
+                            const A* __restrict__ work, T* __restrict__ grad_grid) {
+  __shared__ A tile[kTileX][kTileX + 1];
+  const int64_t cells = s.GD * s.GH * s.GW, b = blockIdx.z;
+  const int64_t cell0 = static_cast<int64_t>(blockIdx.x) * kTileX, c0 = static_cast<int64_t>(blockIdx.y) * kTileX;
+  const int64_t c = c0 + threadIdx.x;
+  for (int r = threadIdx.y; r < kTileX; r += kTileY) {
+    const int64_t cell = cell0 + r;
+    if (cell >= cells || c >= s.Cg) continue;
+    const int64_t gx = cell % s.GW, zy = cell / s.GW, gy = zy % s.GH, z = zy / s.GH;
+    A v = work[ws.part(s, 0, b, z, gy, gx) + c];
+    if (gx > 0) v += work[ws.part(s, 1, b, z, gy, gx) + c];
+    if (gy > 0 && gy % sp.rows_per_seg == 0) {
+      const int64_t seg = gy / sp.rows_per_seg - 1;
+      v += work[ws.spill(s, 0, seg, b, z, gx) + c];
+      if (gx > 0) v += work[ws.spill(s, 1, seg, b, z, gx) + c];
+    }
+    tile[r][threadIdx.x] = v;
+  }
+  __syncthreads();
+  const int64_t cell = cell0 + threadIdx.x;
+  for (int r = threadIdx.y; r < kTileX; r += kTileY) {
+    const int64_t cw = c0 + r;
+    if (cell < cells && cw < s.Cg) grad_grid[(b * s.Cg + cw) * cells + cell] = from_acc<T>(tile[threadIdx.x][r]);
+  }
+}
+
+// out (B, C, R) = in (B, R, C) transposed per image, through a 32x32 tile (both sides
+// coalesced): the grid's channel-last copy (R = Cg, C = cells).
+template <typename T>
+__global__ void __launch_bounds__(kTileX * kTileY)
+    transpose_kernel(const T* __restrict__ in, T* __restrict__ out, const int64_t R, const int64_t C) {
+  __shared__ T tile[kTileX][kTileX + 1];
+  const int64_t b = blockIdx.z, r0 = static_cast<int64_t>(blockIdx.y) * kTileX;
+  const int64_t c0 = static_cast<int64_t>(blockIdx.x) * kTileX;
+  in += b * R * C;
+  out += b * R * C;
+  for (int k = threadIdx.y; k < kTileX; k += kTileY)
+    if (r0 + k < R && c0 + threadIdx.x < C) tile[k][threadIdx.x] = in[(r0 + k) * C + c0 + threadIdx.x];
+  __syncthreads();
+  for (int k = threadIdx.y; k < kTileX; k += kTileY)
+    if (c0 + k < C && r0 + threadIdx.x < R) out[(c0 + k) * R + r0 + threadIdx.x] = tile[threadIdx.x][k];
 }
 
 // BILATERAL_SLICE_GRID_BLOCKS_PER_SM picks the grid-gradient kernel's register budget (2 or
@@ -617,8 +738,9 @@ int grid_blocks_per_sm() {
 }
 
 template <typename T, typename A, int ZC>
-cudaError_t launch_backward_grid(const SliceShape& s, const GridGradLayout& l, const T* guide,
-                                 const T* input, const T* grad_out, A* accum, cudaStream_t stream) {
+cudaError_t launch_backward_grid(const SliceShape& s, const GridGradLayout& l, const GridGradSplit& sp,
+                                 const T* guide, const T* input, const T* grad_out, A* work,
+                                 T* grad_grid, cudaStream_t stream) {
   auto kernel = grid_blocks_per_sm() == 2 ? backward_grid_kernel<T, A, ZC, 2> : backward_grid_kernel<T, A, ZC, 3>;
   const size_t smem = l.smem_bytes(sizeof(A));
   cudaError_t e;
@@ -626,14 +748,17 @@ cudaError_t launch_backward_grid(const SliceShape& s, const GridGradLayout& l, c
     e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(smem));
     if (e != cudaSuccess) return e;
   }
+  const GridGradWorkspace ws(s, sp);
   const int64_t chunks = (s.Cg + l.channels - 1) / l.channels;
-  const dim3 blocks(static_cast<unsigned int>((s.GW + 1) / 2), static_cast<unsigned int>((s.GH + 1) / 2),
+  const dim3 blocks(static_cast<unsigned int>(s.GW), static_cast<unsigned int>(sp.nseg),
                     static_cast<unsigned int>(s.B * chunks));
-  for (int color = 0; color < 4; ++color) {  // fixed order: (0,0), (1,0), (0,1), (1,1)
-    kernel<<<blocks, l.threads(), smem, stream>>>(s, l, color & 1, color >> 1, guide, input, grad_out, accum);
-    if ((e = cudaGetLastError()) != cudaSuccess) return e;
-  }
-  return cudaSuccess;
+  kernel<<<blocks, l.threads(), smem, stream>>>(s, l, sp, ws, guide, input, grad_out, work);
+  if ((e = cudaGetLastError()) != cudaSuccess) return e;
+  const int64_t cells = s.GD * s.GH * s.GW;
+  const dim3 tiles(static_cast<unsigned int>((cells + kTileX - 1) / kTileX),
+                   static_cast<unsigned int>((s.Cg + kTileX - 1) / kTileX), static_cast<unsigned int>(s.B));
+  grid_grad_finish_kernel<T, A><<<tiles, dim3(kTileX, kTileY), 0, stream>>>(s, sp, ws, work, grad_grid);
+  return cudaGetLastError();
 }
 
 }  // namespace
@@ -690,30 +815,48 @@ cudaError_t backward_pixels(const SliceShape& s, const T* grid_cl, const T* guid
   return cudaGetLastError();
 }
 
+template <typename T>
+cudaError_t channel_last_grid(const SliceShape& s, const T* grid, T* grid_cl, cudaStream_t stream) {
+  const int64_t cells = s.GD * s.GH * s.GW;
+  if (s.B * s.Cg * cells == 0) return cudaSuccess;
+  const dim3 tiles(static_cast<unsigned int>((cells + kTileX - 1) / kTileX),
+                   static_cast<unsigned int>((s.Cg + kTileX - 1) / kTileX), static_cast<unsigned int>(s.B));
+  transpose_kernel<T><<<tiles, dim3(kTileX, kTileY), 0, stream>>>(grid, grid_cl, s.Cg, cells);
+  return cudaGetLastError();
+}
+
+template <typename A>
+int64_t backward_grid_workspace(const SliceShape& s) {
+  if (s.B * s.Cg * s.GD * s.GH * s.GW == 0) return 0;
+  const GridGradLayout l = grid_grad_layout(s, sizeof(A));
+  return GridGradWorkspace(s, grid_grad_split(s, l)).elements();
+}
+template int64_t backward_grid_workspace<float>(const SliceShape&);
+template int64_t backward_grid_workspace<double>(const SliceShape&);
+
 template <typename T, typename A>
 cudaError_t backward_grid(const SliceShape& s, const T* guide, const T* input, const T* grad_out,
-                          A* accum, cudaStream_t stream) {
-  const int64_t numel = s.B * s.Cg * s.GD * s.GH * s.GW;
-  if (numel == 0) return cudaSuccess;
-  const cudaError_t e = cudaMemsetAsync(accum, 0, numel * sizeof(A), stream);
-  if (e != cudaSuccess) return e;
+                          A* work, T* grad_grid, cudaStream_t stream) {
+  if (s.B * s.Cg * s.GD * s.GH * s.GW == 0) return cudaSuccess;
   const GridGradLayout l = grid_grad_layout(s, sizeof(A));
+  const GridGradSplit sp = grid_grad_split(s, l);
   switch (l.zc) {
-    case 1: return launch_backward_grid<T, A, 1>(s, l, guide, input, grad_out, accum, stream);
-    case 2: return launch_backward_grid<T, A, 2>(s, l, guide, input, grad_out, accum, stream);
-    case 3: return launch_backward_grid<T, A, 3>(s, l, guide, input, grad_out, accum, stream);
-    case 4: return launch_backward_grid<T, A, 4>(s, l, guide, input, grad_out, accum, stream);
-    default: return launch_backward_grid<T, A, 8>(s, l, guide, input, grad_out, accum, stream);
+    case 1: return launch_backward_grid<T, A, 1>(s, l, sp, guide, input, grad_out, work, grad_grid, stream);
+    case 2: return launch_backward_grid<T, A, 2>(s, l, sp, guide, input, grad_out, work, grad_grid, stream);
+    case 3: return launch_backward_grid<T, A, 3>(s, l, sp, guide, input, grad_out, work, grad_grid, stream);
+    case 4: return launch_backward_grid<T, A, 4>(s, l, sp, guide, input, grad_out, work, grad_grid, stream);
+    default: return launch_backward_grid<T, A, 8>(s, l, sp, guide, input, grad_out, work, grad_grid, stream);
   }
 }
 
 #define BS_INSTANTIATE(T)                                                                     \
+  template cudaError_t channel_last_grid<T>(const SliceShape&, const T*, T*, cudaStream_t);    \
   template cudaError_t forward<T>(const SliceShape&, const T*, const T*, const T*, T*,          \
                                   cudaStream_t);                                              \
   template cudaError_t backward_pixels<T>(const SliceShape&, const T*, const T*, const T*,      \
                                           const T*, T*, T*, cudaStream_t);                    \
   template cudaError_t backward_grid<T, acc_t<T>>(const SliceShape&, const T*, const T*,        \
-                                                  const T*, acc_t<T>*, cudaStream_t);
+                                                  const T*, acc_t<T>*, T*, cudaStream_t);
 BS_INSTANTIATE(float)
 BS_INSTANTIATE(double)
 BS_INSTANTIATE(__half)

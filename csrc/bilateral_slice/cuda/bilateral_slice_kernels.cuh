@@ -10,6 +10,10 @@
 namespace bilateral_slice {
 namespace cuda {
 
+// grid_cl (B, GD, GH, GW, Cg) from a contiguous grid (B, Cg, GD, GH, GW).
+template <typename T>
+cudaError_t channel_last_grid(const SliceShape& s, const T* grid, T* grid_cl, cudaStream_t stream);
+
 // out (B, Cout, H, W) from the channel-last grid copy (B, GD, GH, GW, Cg).
 template <typename T>
 cudaError_t forward(const SliceShape& s, const T* grid_cl, const T* guide, const T* input,
@@ -21,11 +25,16 @@ cudaError_t backward_pixels(const SliceShape& s, const T* grid_cl, const T* guid
                             const T* input, const T* grad_out, T* grad_input, T* grad_guide,
                             cudaStream_t stream);
 
-// The grid gradient, accumulated channel-last, (B, GD, GH, GW, Cg), into accum (float,
-// or double for double): the launcher transposes it into grad_grid's layout and dtype.
+// Elements of the accumulator type A (float, or double for double) that backward_grid
+// needs as workspace for this shape.
+template <typename A>
+int64_t backward_grid_workspace(const SliceShape& s);
+
+// grad_grid (B, Cg, GD, GH, GW), contiguous, every element written; work holds
+// backward_grid_workspace<A>(s) elements.
 template <typename T, typename A>
 cudaError_t backward_grid(const SliceShape& s, const T* guide, const T* input, const T* grad_out,
-                          A* accum, cudaStream_t stream);
+                          A* work, T* grad_grid, cudaStream_t stream);
 
 }  // namespace cuda
 }  // namespace bilateral_slice
