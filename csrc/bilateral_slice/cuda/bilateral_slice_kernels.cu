@@ -586,7 +586,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
           if (d < 0) continue;
           A sum = A(0);
           for (int pt = 0; pt < l.parts; ++pt) sum += s_red[((pt * 2 + side) * ZC + j) * CC + ch];
-          work[d + j * s.GH * s.GW * s.Cg + ch] = sum;
+          work[d + ch] = sum;
         }
       }
 #pragma unroll
