@@ -5,8 +5,8 @@ The same geometry as csrc/bilateral_slice/geometry.h (docs/semantics.md):
   channel by channel and applied at once, never stored;
 - backward_pixels: one thread per pixel for the input and guide gradients;
 - backward_grid: a gather, one thread per grid element column (b, c, gy, gx) summing
-  over the pixels whose taps touch that cell, in a fixed order, its depth bins in
-  registers, each written once: no atomics, no races, the same bits every run.
+  over the pixels whose taps touch that cell, in a fixed order: no atomics, no races,
+  the same bits every run.
 Kernels are generic over float32/float64 and compile on first use into Warp's cache.
 """
 
@@ -199,10 +199,6 @@ def cell_weight(i0: int, i1: int, t: Any, cell: int):
     return w
 
 
-# Depth bins a backward_grid_kernel thread sums in registers per pass over its pixels.
-GRID_BINS_PER_PASS = wp.constant(8)
-
-
 @wp.kernel
 def backward_grid_kernel(guide: wp.array(dtype=Any, ndim=3), inp: wp.array(dtype=Any, ndim=4),
                          gout: wp.array(dtype=Any, ndim=4), grad_grid: wp.array(dtype=Any, ndim=4),
@@ -219,88 +215,22 @@ def backward_grid_kernel(guide: wp.array(dtype=Any, ndim=3), inp: wp.array(dtype
     ci = (co / kout) * kin + i
     ylo, yhi = pixel_range(gy, H, GH)
     xlo, xhi = pixel_range(gx, W, GW)
-    zero = guide[b, 0, 0] - guide[b, 0, 0]
-    one = zero + type(zero)(1.0)
-    # GRID_BINS_PER_PASS bins summed in registers per pass, each written once (no
-    # read-modify-write of the gradient in memory); deep grids take several passes.
-    for z_base in range(0, GD, GRID_BINS_PER_PASS):
-        n = GD - z_base
-        a0 = zero
-        a1 = zero
-        a2 = zero
-        a3 = zero
-        a4 = zero
-        a5 = zero
-        a6 = zero
-        a7 = zero
-        for y in range(ylo, yhi + 1):
-            y0, y1, ty = axis_tap(y, H, GH, one)
-            wy = cell_weight(y0, y1, ty, gy)
-            if wy != zero:
-                for x in range(xlo, xhi + 1):
-                    x0, x1, tx = axis_tap(x, W, GW, one)
-                    wxy = wy * cell_weight(x0, x1, tx, gx)
-                    if wxy != zero:
-                        z0, z1, wz0, wz1, dw0, dw1 = depth_taps(guide[b, y, x], GD, llt)
-                        d = gout[b, co, y, x]
-                        if i < kin:
-                            d = d * inp[b, ci, y, x]
-                        e0 = wxy * wz0 * d
-                        e1 = wxy * wz1 * d
-                        z0 = z0 - z_base
-                        z1 = z1 - z_base
-                        # Bins past the grid's depth are skipped (a uniform branch).
-                        if z0 == 0:
-                            a0 += e0
-                        if z1 == 0:
-                            a0 += e1
-                        if n > 1:
-                            if z0 == 1:
-                                a1 += e0
-                            if z1 == 1:
-                                a1 += e1
-                        if n > 2:
-                            if z0 == 2:
-                                a2 += e0
-                            if z1 == 2:
-                                a2 += e1
-                        if n > 3:
-                            if z0 == 3:
-                                a3 += e0
-                            if z1 == 3:
-                                a3 += e1
-                        if n > 4:
-                            if z0 == 4:
-                                a4 += e0
-                            if z1 == 4:
-                                a4 += e1
-                            if z0 == 5:
-                                a5 += e0
-                            if z1 == 5:
-                                a5 += e1
-                            if z0 == 6:
-                                a6 += e0
-                            if z1 == 6:
-                                a6 += e1
-                            if z0 == 7:
-                                a7 += e0
-                            if z1 == 7:
-                                a7 += e1
-        grad_grid[b, c, z_base, cell] = a0
-        if n > 1:
-            grad_grid[b, c, z_base + 1, cell] = a1
-        if n > 2:
-            grad_grid[b, c, z_base + 2, cell] = a2
-        if n > 3:
-            grad_grid[b, c, z_base + 3, cell] = a3
-        if n > 4:
-            grad_grid[b, c, z_base + 4, cell] = a4
-        if n > 5:
-            grad_grid[b, c, z_base + 5, cell] = a5
-        if n > 6:
-            grad_grid[b, c, z_base + 6, cell] = a6
-        if n > 7:
-            grad_grid[b, c, z_base + 7, cell] = a7
+    for y in range(ylo, yhi + 1):
+        g0 = guide[b, y, 0]
+        one = type(g0)(1.0)
+        y0, y1, ty = axis_tap(y, H, GH, one)
+        wy = cell_weight(y0, y1, ty, gy)
+        if wy != type(g0)(0.0):
+            for x in range(xlo, xhi + 1):
+                x0, x1, tx = axis_tap(x, W, GW, one)
+                wxy = wy * cell_weight(x0, x1, tx, gx)
+                if wxy != type(g0)(0.0):
+                    z0, z1, wz0, wz1, dw0, dw1 = depth_taps(guide[b, y, x], GD, llt)
+                    d = gout[b, co, y, x]
+                    if i < kin:
+                        d = d * inp[b, ci, y, x]
+                    grad_grid[b, c, z0, cell] = grad_grid[b, c, z0, cell] + wxy * wz0 * d
+                    grad_grid[b, c, z1, cell] = grad_grid[b, c, z1, cell] + wxy * wz1 * d
 
 
 def _check_size(*tensors):
@@ -364,7 +294,7 @@ def backward(gout, grid, guide, inp, groups, has_offset, mode, output_mask):
     kin = Cin // groups
     kout = grid.shape[1] // (groups * (kin + int(has_offset)))
     need_grid, need_guide, need_input = output_mask
-    grad_grid = torch.empty_like(grid, memory_format=torch.contiguous_format) if need_grid \
+    grad_grid = torch.zeros_like(grid, memory_format=torch.contiguous_format) if need_grid \
         else grid.new_empty(0)
     grad_guide = torch.empty_like(guide, memory_format=torch.contiguous_format) if need_guide \
         else guide.new_empty(0)

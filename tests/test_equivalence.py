@@ -26,9 +26,9 @@ def test_float32_matches_reference(backend, device, case):
     assert_matches_reference(backend, device, case, torch.float32, tol=2e-5)
 
 
-# Deeper grids than the drawn ones (GD <= 8): the grid-gradient kernels sum a bounded
-# number of depth bins in registers per pass over the pixels (8 for Warp, up to 8 for
-# CUDA), so these take two and three passes, the last one partial.
+# Deeper grids than the drawn ones (GD <= 8): the CUDA grid gradient sums at most 8 depth
+# bins in registers per pass over the pixels, so these take two and three passes, the
+# last one partial.
 @pytest.mark.parametrize("backend, device", FUSED)
 @pytest.mark.parametrize("GD, mode", [(9, "llt"), (17, "hdrnet"), (16, "llt")])
 def test_deep_grids_match_reference(backend, device, GD, mode):
