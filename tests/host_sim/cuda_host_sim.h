@@ -1,0 +1,86 @@
+// Host simulation of the CUDA subset that csrc/bilateral_slice/cuda/*.cu uses, so that the
+// kernels' logic (indexing, barriers, shared-memory reuse) is tested on machines without a
+// GPU: one std::thread per CUDA thread, blocks one after another, __syncthreads as a
+// std::barrier, shared memory filled with garbage before each block. Timing, warps and
+// memory coherence are not simulated; the GPU suite on the device covers those.
+#pragma once
+#include <barrier>
+#include <cmath>
+#include <cstdint>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <thread>
+#include <vector>
+
+#define __global__
+#define __device__
+#define __host__
+#define __forceinline__ inline
+#define __launch_bounds__(...)
+#define __restrict__ __restrict
+#define __align__(n) alignas(n)
+
+struct dim3 {
+  unsigned x, y, z;
+  dim3(unsigned a = 1, unsigned b = 1, unsigned c = 1) : x(a), y(b), z(c) {}
+};
+inline thread_local dim3 threadIdx, blockIdx;
+inline dim3 blockDim, gridDim;
+inline std::barrier<>* sim_block_barrier = nullptr;
+inline void __syncthreads() { sim_block_barrier->arrive_and_wait(); }
+alignas(16) inline unsigned char sim_shared_memory[228 * 1024];  // Hopper's per-SM limit
+
+using cudaError_t = int;
+using cudaStream_t = void*;
+constexpr cudaError_t cudaSuccess = 0;
+enum { cudaFuncAttributeMaxDynamicSharedMemorySize };
+inline cudaError_t cudaGetLastError() { return cudaSuccess; }
+inline cudaError_t cudaMemsetAsync(void* p, int v, size_t n, cudaStream_t) {
+  std::memset(p, v, n);
+  return cudaSuccess;
+}
+template <typename F>
+cudaError_t cudaFuncSetAttribute(F, int, int) { return cudaSuccess; }
+
+struct float4 { float x, y, z, w; };
+struct float2 { float x, y; };
+struct __half { float v; };
+struct __nv_bfloat16 { float v; };
+inline float __half2float(__half h) { return h.v; }
+inline float __bfloat162float(__nv_bfloat16 h) { return h.v; }
+inline __half __float2half(float f) { return {f}; }
+inline __nv_bfloat16 __float2bfloat16(float f) { return {f}; }
+template <typename T>
+T __ldg(const T* p) { return *p; }
+inline int64_t min(int64_t a, int64_t b) { return a < b ? a : b; }
+inline int min(int a, int b) { return a < b ? a : b; }
+
+// kernel<<<grid, block, smem, stream>>>(args...) becomes sim_launch(kernel, grid, block,
+// smem, stream, args...).
+template <typename F, typename... Args>
+void sim_launch(F kernel, dim3 grid, dim3 block, size_t smem, cudaStream_t, Args... args) {
+  if (smem > sizeof(sim_shared_memory)) {
+    std::fprintf(stderr, "sim_launch: %zu bytes of shared memory asked, more than a GPU has\n", smem);
+    std::abort();
+  }
+  gridDim = grid;
+  blockDim = block;
+  const unsigned n = block.x * block.y * block.z;
+  for (unsigned bz = 0; bz < grid.z; ++bz)
+    for (unsigned by = 0; by < grid.y; ++by)
+      for (unsigned bx = 0; bx < grid.x; ++bx) {
+        std::memset(sim_shared_memory, 0xFF, sizeof(sim_shared_memory));  // NaN as doubles
+        std::barrier<> barrier(n);
+        sim_block_barrier = &barrier;
+        std::vector<std::thread> threads;
+        for (unsigned t = 0; t < n; ++t)
+          threads.emplace_back([&, t] {
+            blockIdx = dim3(bx, by, bz);
+            threadIdx = dim3(t % block.x, (t / block.x) % block.y, t / (block.x * block.y));
+            kernel(args...);
+            barrier.arrive_and_drop();  // a thread that returns leaves the block's barriers
+          });
+        for (auto& th : threads) th.join();
+      }
+}

@@ -1,0 +1,93 @@
+"""The CUDA kernels' logic on machines without a GPU (CI): the kernel file is compiled
+with g++ against a host simulation of the CUDA subset it uses (host_sim/cuda_host_sim.h:
+a std::thread per CUDA thread, barriers, garbage-filled shared memory) and its forward,
+per-pixel backward and grid gradient are compared with the float64 reference. This
+catches indexing, barrier and workspace mistakes that the nvcc compile check cannot;
+speed, warps and memory ordering are for the GPU suite on the device."""
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from bilateral_slice.reference import bilateral_slice_apply_reference
+
+from .strategies import make_tensors
+
+ROOT = Path(__file__).resolve().parents[1]
+KERNELS = ROOT / "csrc" / "bilateral_slice" / "cuda" / "bilateral_slice_kernels.cu"
+SIM = Path(__file__).parent / "host_sim"
+CXX = shutil.which("g++")
+
+
+def _host_source(text):
+    """The kernel file as host C++: the simulation's header in place of CUDA's, shared
+    memory from the simulation, launches as sim_launch calls."""
+    text = re.sub(r"#include <cuda_(bf16|fp16)\.h>\n", "", text)
+    text = text.replace('#include "bilateral_slice_kernels.cuh"', '#include "cuda/bilateral_slice_kernels.cuh"')
+    text = text.replace("extern __shared__ __align__(16) unsigned char smem_raw[];",
+                        "unsigned char* smem_raw = sim_shared_memory;")
+    text = text.replace("__shared__ ", "static ")
+    text, launches = re.subn(r"(\w+(?:<[^<>;]*>)?)<<<(.*?)>>>\(", r"sim_launch(\1, \2, ", text, flags=re.S)
+    assert launches >= 4, "the kernel launches were not found: update _host_source"
+    return '#include "cuda_host_sim.h"\n#define __CUDACC__\n' + text
+
+
+@pytest.fixture(scope="module")
+def harness(tmp_path_factory):
+    if CXX is None:
+        pytest.skip("no g++ on this machine: the host simulation of the CUDA kernels needs one")
+    build = tmp_path_factory.mktemp("cuda_host_sim")
+    shim = build / "include"
+    shim.mkdir()
+    (shim / "cuda_runtime.h").write_text('#include "cuda_host_sim.h"\n')
+    (build / "kernels_host.cpp").write_text(_host_source(KERNELS.read_text()))
+    exe = build / "harness"
+    cmd = [CXX, "-std=c++20", "-O1", "-pthread", "-w", f"-I{shim}", f"-I{SIM}", f"-I{build}",
+           f"-I{ROOT / 'csrc' / 'bilateral_slice'}", str(SIM / "harness.cpp"), "-o", str(exe)]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode and "-std=c++20" in done.stderr:
+        pytest.skip(f"{CXX} does not support C++20 (std::barrier): {done.stderr[:200]}")
+    assert done.returncode == 0, f"the host simulation did not compile:\n{done.stderr[-3000:]}"
+    return exe
+
+
+# Shapes that take each path: one thread group per channel chunk (LLT's 256 channels) and
+# several (few channels), segments of several cell rows (B*GW >= 512 columns) and of one,
+# a deep grid (two passes over the depth bins), grids finer than the image.
+CASES = {
+    "llt-256-channels": dict(B=1, groups=16, kin=4, kout=4, has_offset=False, mode="llt", GD=3, GH=4, GW=5, H=16, W=20),
+    "hdrnet-few-channels": dict(B=2, groups=1, kin=3, kout=3, has_offset=True, mode="hdrnet", GD=8, GH=3, GW=4, H=13, W=11),
+    "segments-of-4-rows": dict(B=2, groups=2, kin=4, kout=2, has_offset=False, mode="llt", GD=3, GH=7, GW=256, H=30, W=512),
+    "deep-grid": dict(B=1, groups=2, kin=2, kout=2, has_offset=True, mode="llt", GD=11, GH=4, GW=4, H=30, W=33),
+    "grid-finer-than-image": dict(B=2, groups=3, kin=2, kout=1, has_offset=True, mode="hdrnet", GD=2, GH=40, GW=3, H=37, W=1),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_cuda_kernels_on_host_match_reference(harness, tmp_path, name):
+    case = dict(CASES[name], guide_range=(-0.2, 1.2), seed=len(name))
+    grid, guide, inp, gout = make_tensors(case, torch.float64)
+    for label, t in (("grid", grid), ("guide", guide), ("input", inp), ("grad_out", gout)):
+        t.numpy().tofile(tmp_path / label)
+    K = case["kin"] + int(case["has_offset"])
+    args = [case["B"], grid.shape[1], case["GD"], case["GH"], case["GW"], case["H"], case["W"],
+            inp.shape[1], case["groups"], case["kin"], case["kout"], int(case["has_offset"]),
+            int(case["mode"] == "llt")]
+    assert grid.shape[1] == case["groups"] * case["kout"] * K
+    done = subprocess.run([str(harness), *map(str, args)], cwd=tmp_path, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+
+    leaves = [t.clone().requires_grad_() for t in (grid, guide, inp)]
+    ref = bilateral_slice_apply_reference(*leaves, case["groups"], case["has_offset"], case["mode"])
+    ref_grads = torch.autograd.grad(ref, leaves, gout)
+    got = {label: np.fromfile(tmp_path / label) for label in ("out", "grad_grid", "grad_guide", "grad_input")}
+    want = {"out": ref, "grad_grid": ref_grads[0], "grad_guide": ref_grads[1], "grad_input": ref_grads[2]}
+    for label, w in want.items():
+        w = w.detach().numpy().ravel()
+        assert not np.isnan(got[label]).any(), f"{label}: elements left unwritten"
+        np.testing.assert_allclose(got[label], w, rtol=1e-9, atol=1e-9, err_msg=label)
