@@ -27,8 +27,8 @@ def test_float32_matches_reference(backend, device, case):
 
 
 # Deeper grids than the drawn ones (GD <= 8): the CUDA grid gradient sums at most 8 depth
-# bins in registers per pass over the pixels, so these take two and three passes, the
-# last one partial.
+# bins in registers per pass over the pixels, so these take two passes (9: the second
+# partial; 16: both full) and three (17).
 @pytest.mark.parametrize("backend, device", FUSED)
 @pytest.mark.parametrize("GD, mode", [(9, "llt"), (17, "hdrnet"), (16, "llt")])
 def test_deep_grids_match_reference(backend, device, GD, mode):
