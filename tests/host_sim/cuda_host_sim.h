@@ -36,10 +36,6 @@ using cudaStream_t = void*;
 constexpr cudaError_t cudaSuccess = 0;
 enum { cudaFuncAttributeMaxDynamicSharedMemorySize };
 inline cudaError_t cudaGetLastError() { return cudaSuccess; }
-inline cudaError_t cudaMemsetAsync(void* p, int v, size_t n, cudaStream_t) {
-  std::memset(p, v, n);
-  return cudaSuccess;
-}
 template <typename F>
 cudaError_t cudaFuncSetAttribute(F, int, int) { return cudaSuccess; }
 
