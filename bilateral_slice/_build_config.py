@@ -10,6 +10,7 @@ CSRC = os.path.join("csrc", "bilateral_slice")
 
 CPU_SOURCES = [
     os.path.join(CSRC, "ops.cpp"),
+    os.path.join(CSRC, "autograd.cpp"),
     os.path.join(CSRC, "cpu", "bilateral_slice_cpu.cpp"),
 ]
 # The torch-facing launcher (needs torch's CUDA headers) and the torch-free kernels.

@@ -1,6 +1,8 @@
 """Python-side registration of bilateral_slice's operators: fake (meta) kernels and
-autograd for the compiled ops (schemas in csrc/bilateral_slice/ops.cpp), and the Warp
-backend's ops, defined here as torch.library custom ops with the same schema.
+autocast for the compiled ops (schemas in csrc/bilateral_slice/ops.cpp; their autograd
+is in C++, csrc/bilateral_slice/autograd.cpp, so that a backward runs without Python),
+and the Warp backend's ops, defined here as torch.library custom ops with the same
+schema, with their autograd.
 
 Every op computes the contract of docs/semantics.md. Backward ops return an empty
 tensor for a gradient that output_mask does not ask for.
@@ -42,11 +44,12 @@ def _make_autograd(backward_op):
     return backward
 
 
-def _register(forward_op, backward_op):
+def _register(forward_op, backward_op, autograd=True):
     torch.library.register_fake(forward_op)(_fake_forward)
     torch.library.register_fake(backward_op)(_fake_backward)
-    torch.library.register_autograd(forward_op, _make_autograd(backward_op),
-                                    setup_context=_setup_context)
+    if autograd:
+        torch.library.register_autograd(forward_op, _make_autograd(backward_op),
+                                        setup_context=_setup_context)
     # Under autocast the three tensors may arrive in different dtypes: run in float32.
     torch.library.register_autocast(forward_op, "cuda", torch.float32)
 
@@ -55,7 +58,7 @@ native_forward = native_backward = None
 if _extension.C is not None:
     native_forward = torch.ops.bilateral_slice.forward.default
     native_backward = torch.ops.bilateral_slice.backward.default
-    _register(native_forward, native_backward)
+    _register(native_forward, native_backward, autograd=False)  # autograd: C++
 
 
 # --- Warp backend: Python custom ops whose kernels are Warp kernels (_warp_kernels.py).

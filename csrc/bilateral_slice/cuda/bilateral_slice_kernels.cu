@@ -6,7 +6,9 @@
 // 32 consecutive pixels of a row: coalesced; a block's grid taps fall on a few cells:
 // L1 hits). The eight taps of a pixel are eight channel vectors of the channel-last
 // grid copy, read with 16-byte loads where type and channel count allow (VEC = 4
-// floats); coefficients live in registers only. No integer division in the loops.
+// floats); coefficients live in registers only. No integer division in the loops. The
+// group shapes of LLT and HDRNet have compile-time kernels (*_fixed_kernel): one aligned
+// run of K coefficients per output channel, a group's inputs in registers.
 //
 // Grid gradient: a block sweeps the cell rows of one segment of one cell column gx and
 // takes, row by row, the pixels whose lower taps are (gy, gx), so each pixel is visited
@@ -16,13 +18,15 @@
 // registers), and is written once into a workspace of two sides per cell (what the
 // cell's own column and its left neighbour add); a small kernel sums the sides and the
 // segment boundaries' carried rows in a fixed order while transposing into grad_grid's
-// layout. No atomics, no read-modify-write: the same bits every run.
+// layout. No atomics, no read-modify-write: the same bits every run. Each round stages
+// the pixels' output gradients and inputs in shared memory, a warp per channel row.
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
 
 #include <algorithm>
 #include <cstdint>
 #include <cstdlib>
+#include <type_traits>
 
 #include "bilateral_slice_kernels.cuh"
 
@@ -126,28 +130,33 @@ struct Window {
   int64_t y0, x0, ny, nx, cell_stride;
 };
 
-// The eight taps of one pixel: element offsets into the window, weights, and the
-// weights' derivatives with respect to the guide.
-template <typename A>
+// The eight taps of one pixel: element offsets (of type I) into the window, weights,
+// and the weights' derivatives with respect to the guide.
+template <typename A, typename I>
 struct PixelTaps {
-  int64_t off[8];
+  I off[8];
   A w[8];
   A dw[8];
 };
 
-template <typename A>
-__device__ __forceinline__ PixelTaps<A> pixel_taps(const SliceShape& s, const Window& win,
-                                                    int64_t y, int64_t x, A guide) {
+// Offsets into a window staged in shared memory fit 32 bits (half the registers and
+// the integer work of 64-bit ones); into a whole grid in global memory they may not.
+template <bool STAGED>
+using window_index_t = std::conditional_t<STAGED, int, int64_t>;
+
+template <typename A, typename I>
+__device__ __forceinline__ PixelTaps<A, I> pixel_taps(const SliceShape& s, const Window& win,
+                                                       int64_t y, int64_t x, A guide) {
   const Taps<A> ty = spatial_taps<A>(y, s.H, s.GH);
   const Taps<A> tx = spatial_taps<A>(x, s.W, s.GW);
   const Taps<A> tz = depth_taps<A>(guide, s.GD, s.llt);
-  PixelTaps<A> p;
+  PixelTaps<A, I> p;
 #pragma unroll
   for (int k = 0; k < 8; ++k) {
     const int64_t z = (k & 4) ? tz.i1 : tz.i0, yy = ((k & 2) ? ty.i1 : ty.i0) - win.y0,
                   xx = ((k & 1) ? tx.i1 : tx.i0) - win.x0;
     const A wxy = ((k & 2) ? ty.w1 : ty.w0) * ((k & 1) ? tx.w1 : tx.w0);
-    p.off[k] = ((z * win.ny + yy) * win.nx + xx) * win.cell_stride;
+    p.off[k] = static_cast<I>(((z * win.ny + yy) * win.nx + xx) * win.cell_stride);
     p.w[k] = ((k & 4) ? tz.w1 : tz.w0) * wxy;
     p.dw[k] = ((k & 4) ? tz.dw1 : tz.dw0) * wxy;
   }
@@ -270,7 +279,7 @@ __global__ void __launch_bounds__(kThreads)
   const T* grid_b = block_grid<T, A, STAGED>(s, grid_cl, smem_raw, win);
   if (x >= s.W || y >= s.H) return;
   const int64_t HW = s.H * s.W, p = y * s.W + x;
-  const PixelTaps<A> t = pixel_taps<A>(s, win, y, x, to_acc<A>(guide[b * HW + p]));
+  const auto t = pixel_taps<A, window_index_t<STAGED>>(s, win, y, x, to_acc<A>(guide[b * HW + p]));
   // Channels run in order c = (g*kout + o)*K + i; the counters follow them.
   const T* v = input + b * s.Cin * HW + p;  // input channel g*kin of the current group
   T* o_ptr = out + b * s.Cout * HW + p;     // output channel g*kout + o
@@ -304,6 +313,53 @@ __global__ void __launch_bounds__(kThreads)
   }
 }
 
+// forward for a compile-time group shape (KIN inputs, OFFSET): a group's inputs are read
+// once into registers, and each output channel's K = KIN + OFFSET coefficients are one
+// aligned run of the grid (16-byte loads for float), with none of the generic kernel's
+// per-channel bookkeeping (which made that one bound by integer instructions).
+// (At most 64 registers: four blocks per SM, as many as the staged window allows.)
+template <typename T, typename A, int KIN, bool OFFSET, bool STAGED>
+__global__ void __launch_bounds__(kThreads, 4)
+    forward_fixed_kernel(const SliceShape s, const T* __restrict__ grid_cl, const T* __restrict__ guide,
+                         const T* __restrict__ input, T* __restrict__ out) {
+  constexpr int K = KIN + (OFFSET ? 1 : 0);
+  extern __shared__ __align__(16) unsigned char smem_raw[];
+  const int64_t x = static_cast<int64_t>(blockIdx.x) * kTileX + threadIdx.x;
+  const int64_t y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
+  const int64_t b = blockIdx.z;
+  Window win;
+  const T* grid_b = block_grid<T, A, STAGED>(s, grid_cl, smem_raw, win);
+  if (x >= s.W || y >= s.H) return;
+  const int64_t HW = s.H * s.W, p = y * s.W + x;
+  const auto t = pixel_taps<A, window_index_t<STAGED>>(s, win, y, x, to_acc<A>(guide[b * HW + p]));
+  const T* in = input + b * s.Cin * HW + p;
+  T* o_ptr = out + b * s.Cout * HW + p;
+  const T* coef = grid_b;  // output channel co's run starts at co * K
+  // (Loading the next group's inputs ahead, as backward_pixels_fixed does, spills
+  // registers here under the 64-register bound.)
+  for (int64_t g = 0; g < s.groups; ++g, in += KIN * HW) {
+    A v[KIN];
+#pragma unroll
+    for (int i = 0; i < KIN; ++i) v[i] = to_acc<A>(in[i * HW]);
+    for (int64_t o = 0; o < s.kout; ++o, coef += K, o_ptr += HW) {
+      A a[K];
+#pragma unroll
+      for (int k = 0; k < K; ++k) a[k] = A(0);
+#pragma unroll
+      for (int tap = 0; tap < 8; ++tap) {
+        A val[K];
+        load_run<K, STAGED>(coef + t.off[tap], val);
+#pragma unroll
+        for (int k = 0; k < K; ++k) a[k] += t.w[tap] * val[k];
+      }
+      A acc = OFFSET ? a[K - 1] : A(0);
+#pragma unroll
+      for (int i = 0; i < KIN; ++i) acc += a[i] * v[i];
+      *o_ptr = from_acc<T>(acc);
+    }
+  }
+}
+
 template <typename T, typename A, bool STAGED>
 __global__ void __launch_bounds__(kThreads)
     backward_pixels_kernel(const SliceShape s, const T* __restrict__ grid_cl,
@@ -318,7 +374,7 @@ __global__ void __launch_bounds__(kThreads)
   const T* grid_b = block_grid<T, A, STAGED>(s, grid_cl, smem_raw, win);
   if (x >= s.W || y >= s.H) return;
   const int64_t HW = s.H * s.W, p = y * s.W + x;
-  const PixelTaps<A> t = pixel_taps<A>(s, win, y, x, to_acc<A>(guide[b * HW + p]));
+  const auto t = pixel_taps<A, window_index_t<STAGED>>(s, win, y, x, to_acc<A>(guide[b * HW + p]));
   const T* in = input + b * s.Cin * HW + p;
   const T* go = grad_out + b * s.Cout * HW + p;
   T* gin = grad_input ? grad_input + b * s.Cin * HW + p : nullptr;
@@ -366,11 +422,13 @@ __global__ void __launch_bounds__(kThreads)
   const T* grid_b = block_grid<T, A, STAGED>(s, grid_cl, smem_raw, win);
   if (x >= s.W || y >= s.H) return;
   const int64_t HW = s.H * s.W, p = y * s.W + x;
-  const PixelTaps<A> t = pixel_taps<A>(s, win, y, x, to_acc<A>(guide[b * HW + p]));
+  const auto t = pixel_taps<A, window_index_t<STAGED>>(s, win, y, x, to_acc<A>(guide[b * HW + p]));
   const T* in = input + b * s.Cin * HW + p;
   const T* go = grad_out + b * s.Cout * HW + p;
   T* gin = grad_input ? grad_input + b * s.Cin * HW + p : nullptr;
   A gguide = A(0);
+  // (Loading the next group's inputs and output gradients ahead measured slower on the
+  // H100: 1.53 against 1.43 ms at llt-camera.)
   for (int64_t g = 0; g < s.groups; ++g) {
     A v[KIN], gsum[KIN];
 #pragma unroll
@@ -408,6 +466,12 @@ __global__ void __launch_bounds__(kThreads)
   if (grad_guide) grad_guide[b * HW + p] = from_acc<T>(gguide);
 }
 
+// A pixel's ZC depth weights in shared memory, padded to whole 16-byte loads.
+BS_HOST_DEVICE constexpr int padded_depth(int zc) { return (zc + 3) / 4 * 4; }
+
+// Most pixels a round of the grid gradient stages: whole warps of them (see the gather).
+constexpr int kMaxStagePixels = 128;
+
 // Launch geometry of the grid gradient: channels per block (a chunk of Cg, one per
 // thread of a part), thread groups ("parts") splitting a chunk's pixels, pixels staged
 // per round, depth bins held in registers per pass (ZC), and the most output and input
@@ -417,7 +481,7 @@ struct GridGradLayout {
   int threads() const { return channels * parts; }
   size_t smem_bytes(size_t acc) const {
     const size_t stage = size_t(pixels) * sizeof(int64_t) +
-                         (size_t(pixels) * (4 + zc) + size_t(stage_co + stage_ci) * (pixels + 1)) * acc;
+                         (size_t(pixels) * (4 + padded_depth(zc)) + size_t(stage_co + stage_ci) * (pixels + 1)) * acc;
     const size_t reduce = parts > 1 ? size_t(parts) * 2 * zc * channels * acc : 0;
     return std::max(stage, reduce);
   }
@@ -439,7 +503,7 @@ int depth_chunk(int64_t GD) { return GD <= 1 ? 1 : GD <= 2 ? 2 : GD <= 3 ? 3 : G
 GridGradLayout grid_grad_layout(const SliceShape& s, size_t acc) {
   const size_t budget = 48 * 1024;
   const int64_t chunks = (s.Cg + kThreads - 1) / kThreads;
-  GridGradLayout l{static_cast<int>((s.Cg + chunks - 1) / chunks), 1, 128, depth_chunk(s.GD), 0, 0};
+  GridGradLayout l{static_cast<int>((s.Cg + chunks - 1) / chunks), 1, kMaxStagePixels, depth_chunk(s.GD), 0, 0};
   for (int64_t c = 0; c < s.Cg; c += l.channels) {
     const ChunkChannels cc = chunk_channels(s, c, std::min<int64_t>(l.channels, s.Cg - c));
     l.stage_co = std::max(l.stage_co, static_cast<int>(cc.n_co));
@@ -447,6 +511,7 @@ GridGradLayout grid_grad_layout(const SliceShape& s, size_t acc) {
   }
   while (l.pixels > 4 && l.smem_bytes(acc) > budget) l.pixels -= 4;
   // Few channels (HDRNet: 12): several thread groups split the pixels.
+  // (Blocks end up with at least 128 threads: the gather needs whole warps.)
   while ((l.parts + 1) * l.channels <= kThreads) {
     GridGradLayout more = l;
     ++more.parts;
@@ -503,10 +568,11 @@ struct GridGradWorkspace {
 // other contributions came from row gy-1's pixels, carried in registers): it is written
 // once, no read-modify-write and no atomics, into side 0 (cell gx) and side 1 (cell
 // gx+1) of the workspace; the carry past the segment's last row goes to its spill row.
-constexpr int kStageBatch = 8;
+constexpr int kStageBatch = 4;
 
 // MIN_BLOCKS: resident blocks per SM that the register allocation must allow (2: no
-// spills; 3: a few spilled registers for 50% more warps to hide the gather's latency).
+// spills; 3: spilled registers for 50% more warps. With the warp-per-channel gather, 2
+// measured faster on the H100: 1.77 against 2.00 ms at llt-camera).
 template <typename T, typename A, int ZC, int MIN_BLOCKS>
 __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
     backward_grid_kernel(const SliceShape s, const GridGradLayout l, const GridGradSplit sp,
@@ -524,8 +590,9 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
   const int P = l.pixels, stride = P + 1, CC = l.channels;
   int64_t* s_pix = reinterpret_cast<int64_t*>(smem_raw);  // [P] pixel offsets
   A* s_wxy = reinterpret_cast<A*>(s_pix + P);             // [P][4 cells]
-  A* s_wz = s_wxy + 4 * P;                                // [P][ZC depth bins]
-  A* s_gout = s_wz + ZC * P;                              // [n_co][stride]
+  constexpr int ZP = padded_depth(ZC);
+  A* s_wz = s_wxy + 4 * P;                                // [P][ZP depth bins, ZC used]
+  A* s_gout = s_wz + ZP * P;                              // [n_co][stride]
   A* s_in = s_gout + l.stage_co * stride;                 // [n_ci][stride]
   A* s_red = reinterpret_cast<A*>(smem_raw);              // [part][side][bin][CC], aliased
 
@@ -616,32 +683,41 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
           w[1] = wy0 * wx1;
           w[2] = wy1 * wx0;
           w[3] = wy1 * wx1;
-          A* wz = s_wz + ZC * k;
+          A* wz = s_wz + ZP * k;
 #pragma unroll
-          for (int j = 0; j < ZC; ++j)
-            wz[j] = (tz.i0 == z_begin + j ? tz.w0 : A(0)) + (tz.i1 == z_begin + j ? tz.w1 : A(0));
+          for (int j = 0; j < ZP; ++j)
+            wz[j] = j < ZC ? (tz.i0 == z_begin + j ? tz.w0 : A(0)) + (tz.i1 == z_begin + j ? tz.w1 : A(0)) : A(0);
           s_pix[k] = y * s.W + x;
         }
         __syncthreads();
-        // The gather, kStageBatch independent loads in flight per thread before their
-        // stores (one at a time left the block waiting on each load's latency).
-        const int total = n_stage * count;
-        for (int e0 = threadIdx.x; e0 < total; e0 += kStageBatch * blockDim.x) {
-          T v[kStageBatch];
+        // The gather: whole warp w stages the channel rows w, w + nwarps, ... and lane l the
+        // round's pixels l, l + 32, ..., whose offsets it keeps in registers; an element is
+        // then one load and one store, kStageBatch channels' loads in flight per lane.
+        const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, nwarps = blockDim.x / 32;
+        if (warp < nwarps) {
+          constexpr int kSlots = kMaxStagePixels / 32;
+          int64_t off[kSlots];
 #pragma unroll
-          for (int u = 0; u < kStageBatch; ++u) {
-            const int e = e0 + u * static_cast<int>(blockDim.x);
-            if (e < total) {
-              const int ch = e / count, k = e - ch * count;
-              v[u] = ch < n_co ? gout_b[ch * HW + s_pix[k]] : in_b[(ch - n_co) * HW + s_pix[k]];
+          for (int j = 0; j < kSlots; ++j) off[j] = lane + 32 * j < count ? s_pix[lane + 32 * j] : -1;
+          for (int ch0 = warp; ch0 < n_stage; ch0 += kStageBatch * nwarps) {
+            T v[kStageBatch][kSlots];
+#pragma unroll
+            for (int u = 0; u < kStageBatch; ++u) {
+              const int ch = ch0 + u * nwarps;
+              if (ch >= n_stage) continue;
+              const T* src = ch < n_co ? gout_b + ch * HW : in_b + (ch - n_co) * HW;
+#pragma unroll
+              for (int j = 0; j < kSlots; ++j)
+                if (off[j] >= 0) v[u][j] = src[off[j]];
             }
-          }
 #pragma unroll
-          for (int u = 0; u < kStageBatch; ++u) {
-            const int e = e0 + u * static_cast<int>(blockDim.x);
-            if (e < total) {
-              const int ch = e / count, k = e - ch * count;
-              (ch < n_co ? s_gout + ch * stride : s_in + (ch - n_co) * stride)[k] = to_acc<A>(v[u]);
+            for (int u = 0; u < kStageBatch; ++u) {
+              const int ch = ch0 + u * nwarps;
+              if (ch >= n_stage) continue;
+              A* dst = ch < n_co ? s_gout + ch * stride : s_in + (ch - n_co) * stride;
+#pragma unroll
+              for (int j = 0; j < kSlots; ++j)
+                if (off[j] >= 0) dst[lane + 32 * j] = to_acc<A>(v[u][j]);
             }
           }
         }
@@ -649,11 +725,12 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
         if (active) {
           const A* gorow = s_gout + row_out * stride;
           const A* inrow = s_in + row_in * stride;
+#pragma unroll 4
           for (int k = part; k < count; k += l.parts) {
             const A d = gorow[k] * (is_input ? inrow[k] : A(1));
-            A w4[4], wz[ZC];
+            A w4[4], wz[ZP];
             load_run<4, true>(s_wxy + 4 * k, w4);  // broadcast: one pixel for the whole part
-            load_run<ZC, true>(s_wz + ZC * k, wz);
+            load_run<ZP, true>(s_wz + ZP * k, wz);
 #pragma unroll
             for (int cell = 0; cell < 4; ++cell) w4[cell] *= d;
 #pragma unroll
@@ -728,11 +805,11 @@ __global__ void __launch_bounds__(kTileX * kTileY)
 }
 
 // BILATERAL_SLICE_GRID_BLOCKS_PER_SM picks the grid-gradient kernel's register budget (2 or
-// 3 resident blocks per SM, default 3): a tuning knob for bench.kernels.
+// 3 resident blocks per SM, default 2): a tuning knob for bench.kernels.
 int grid_blocks_per_sm() {
   static const int blocks = [] {
     const char* v = std::getenv("BILATERAL_SLICE_GRID_BLOCKS_PER_SM");
-    return v && std::strtol(v, nullptr, 10) == 2 ? 2 : 3;
+    return v && std::strtol(v, nullptr, 10) == 3 ? 3 : 2;
   }();
   return blocks;
 }
@@ -761,6 +838,20 @@ cudaError_t launch_backward_grid(const SliceShape& s, const GridGradLayout& l, c
   return cudaGetLastError();
 }
 
+// The group shapes with compile-time kernels, those of LLT (64 channels in 32, 16 or 8
+// groups) and of HDRNet: make(kin, offset) (std::integral_constant and std::bool_constant)
+// gives the kernel for one; any other shape keeps the generic kernel. The fixed kernels'
+// vector loads need an aligned grid (a caller's channel-last view at an odd offset is not).
+template <typename Kernel, typename Make>
+Kernel fixed_group_kernel(const SliceShape& s, Kernel generic, Make make) {
+  using std::bool_constant, std::integral_constant;
+  if (!s.has_offset && s.kin == 2) return make(integral_constant<int, 2>{}, bool_constant<false>{});
+  if (!s.has_offset && s.kin == 4) return make(integral_constant<int, 4>{}, bool_constant<false>{});
+  if (!s.has_offset && s.kin == 8) return make(integral_constant<int, 8>{}, bool_constant<false>{});
+  if (s.has_offset && s.kin == 3) return make(integral_constant<int, 3>{}, bool_constant<true>{});
+  return generic;
+}
+
 }  // namespace
 
 template <typename T>
@@ -774,6 +865,11 @@ cudaError_t forward(const SliceShape& s, const T* grid_cl, const T* guide, const
   const bool vec4 = sizeof(T) == 4 && sizeof(A) == 4 && s.Cg % 4 == 0 && aligned16(grid_cl);
   auto kernel = vec4 ? (st.enabled ? forward_kernel<T, A, 4, true> : forward_kernel<T, A, 4, false>)
                      : (st.enabled ? forward_kernel<T, A, 1, true> : forward_kernel<T, A, 1, false>);
+  if (aligned16(grid_cl))
+    kernel = fixed_group_kernel(s, kernel, [&](auto kin, auto offset) {
+      return st.enabled ? forward_fixed_kernel<T, A, kin.value, offset.value, true>
+                        : forward_fixed_kernel<T, A, kin.value, offset.value, false>;
+    });
   if (smem > 48 * 1024) {
     const cudaError_t e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
                                                static_cast<int>(smem));
@@ -790,21 +886,12 @@ cudaError_t backward_pixels(const SliceShape& s, const T* grid_cl, const T* guid
   using A = acc_t<T>;
   const Staging st = staging_for<A>(s, sizeof(T));
   const size_t smem = st.bytes(s, sizeof(T));
-  auto pick = [&](auto staged, auto direct) { return st.enabled ? staged : direct; };
-  using Kernel = decltype(&backward_pixels_kernel<T, A, true>);
-  Kernel kernel = pick(backward_pixels_kernel<T, A, true>, backward_pixels_kernel<T, A, false>);
-  // The group shapes of LLT (64 channels in 32, 16 or 8 groups) and of HDRNet; vector
-  // loads need an aligned grid (not so for a caller's channel-last view at an odd offset).
-  if (aligned16(grid_cl)) {
-    if (!s.has_offset && s.kin == 2)
-      kernel = pick(backward_pixels_fixed_kernel<T, A, 2, false, true>, backward_pixels_fixed_kernel<T, A, 2, false, false>);
-    else if (!s.has_offset && s.kin == 4)
-      kernel = pick(backward_pixels_fixed_kernel<T, A, 4, false, true>, backward_pixels_fixed_kernel<T, A, 4, false, false>);
-    else if (!s.has_offset && s.kin == 8)
-      kernel = pick(backward_pixels_fixed_kernel<T, A, 8, false, true>, backward_pixels_fixed_kernel<T, A, 8, false, false>);
-    else if (s.has_offset && s.kin == 3)
-      kernel = pick(backward_pixels_fixed_kernel<T, A, 3, true, true>, backward_pixels_fixed_kernel<T, A, 3, true, false>);
-  }
+  auto kernel = st.enabled ? backward_pixels_kernel<T, A, true> : backward_pixels_kernel<T, A, false>;
+  if (aligned16(grid_cl))
+    kernel = fixed_group_kernel(s, kernel, [&](auto kin, auto offset) {
+      return st.enabled ? backward_pixels_fixed_kernel<T, A, kin.value, offset.value, true>
+                        : backward_pixels_fixed_kernel<T, A, kin.value, offset.value, false>;
+    });
   if (smem > 48 * 1024) {
     const cudaError_t e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
                                                static_cast<int>(smem));
