@@ -4,9 +4,10 @@ The same geometry as csrc/bilateral_slice/geometry.h (docs/semantics.md):
 - forward: one thread per pixel, the coefficients blended from the eight grid taps
   channel by channel and applied at once, never stored;
 - backward_pixels: one thread per pixel for the input and guide gradients;
-- backward_grid: a gather, one thread per grid element column (b, c, gy, gx) summing
-  over the pixels whose taps touch that cell, in a fixed order: no atomics, no races,
-  the same bits every run.
+- backward_grid: a gather, one thread per (image, output channel, cell) summing the
+  output channel's K grid channels over the pixels whose taps touch that cell, in a
+  fixed order (on a GPU, over row ranges of the footprint summed afterwards): no
+  atomics, no races, the same bits every run.
 Kernels are generic over float32/float64 and compile on first use into Warp's cache.
 """
 
@@ -201,21 +202,29 @@ def cell_weight(i0: int, i1: int, t: Any, cell: int):
 
 @wp.kernel
 def backward_grid_kernel(guide: wp.array(dtype=Any, ndim=3), inp: wp.array(dtype=Any, ndim=4),
-                         gout: wp.array(dtype=Any, ndim=4), grad_grid: wp.array(dtype=Any, ndim=4),
-                         GH: int, GW: int, kin: int, kout: int, has_offset: int, llt: int):
-    b, c, cell = wp.tid()
-    GD = grad_grid.shape[2]
+                         gout: wp.array(dtype=Any, ndim=4), partial: wp.array(dtype=Any, ndim=4),
+                         GH: int, GW: int, kin: int, kout: int, has_offset: int, llt: int,
+                         rows_per_part: int):
+    """One thread per (part, image, output channel, cell): the K grid channels of output
+    channel co at one cell, summed over the part's rows of the cell's footprint. A pixel's
+    taps and output gradient are computed once for the K channels (not once per channel).
+    partial is (parts * B, Cg, GD, GH*GW); the caller sums the parts in a fixed order."""
+    pb, co, cell = wp.tid()
+    B = guide.shape[0]
+    part = pb / B
+    b = pb - part * B
+    GD = partial.shape[2]
     H = guide.shape[1]
     W = guide.shape[2]
     gy = cell / GW
     gx = cell - gy * GW
     K = kin + has_offset
-    co = c / K
-    i = c - co * K
-    ci = (co / kout) * kin + i
+    first_in = (co / kout) * kin
     ylo, yhi = pixel_range(gy, H, GH)
     xlo, xhi = pixel_range(gx, W, GW)
-    for y in range(ylo, yhi + 1):
+    y_begin = ylo + part * rows_per_part
+    y_end = wp.min(yhi, y_begin + rows_per_part - 1)
+    for y in range(y_begin, y_end + 1):
         g0 = guide[b, y, 0]
         one = type(g0)(1.0)
         y0, y1, ty = axis_tap(y, H, GH, one)
@@ -226,11 +235,26 @@ def backward_grid_kernel(guide: wp.array(dtype=Any, ndim=3), inp: wp.array(dtype
                 wxy = wy * cell_weight(x0, x1, tx, gx)
                 if wxy != type(g0)(0.0):
                     z0, z1, wz0, wz1, dw0, dw1 = depth_taps(guide[b, y, x], GD, llt)
-                    d = gout[b, co, y, x]
-                    if i < kin:
-                        d = d * inp[b, ci, y, x]
-                    grad_grid[b, c, z0, cell] = grad_grid[b, c, z0, cell] + wxy * wz0 * d
-                    grad_grid[b, c, z1, cell] = grad_grid[b, c, z1, cell] + wxy * wz1 * d
+                    d = wxy * gout[b, co, y, x]
+                    for i in range(K):
+                        v = one
+                        if i < kin:
+                            v = inp[b, first_in + i, y, x]
+                        c = co * K + i
+                        partial[pb, c, z0, cell] = partial[pb, c, z0, cell] + wz0 * d * v
+                        partial[pb, c, z1, cell] = partial[pb, c, z1, cell] + wz1 * d * v
+
+
+# Threads the grid gradient aims at on a GPU: more parts (row ranges of a cell's footprint,
+# summed afterwards) where images, output channels and cells alone give too few.
+_GRID_GRAD_THREADS_CUDA = 1 << 17
+
+
+def _grid_grad_parts(device, B, Cout, cells, footprint_rows):
+    if device.type != "cuda":
+        return 1  # Warp runs a CPU launch as one loop: more threads only cost partials
+    wanted = -(-_GRID_GRAD_THREADS_CUDA // max(1, B * Cout * cells))
+    return max(1, min(wanted, footprint_rows))
 
 
 def _check_size(*tensors):
@@ -316,7 +340,15 @@ def backward(gout, grid, guide, inp, groups, has_offset, mode, output_mask):
                               kin, kout, int(has_offset), llt, int(need_input), int(need_guide),
                               GH, GW])
         if need_grid:
-            wp.launch(backward_grid_kernel, dim=(B, grid.shape[1], GH * GW), device=device,
-                      inputs=[gd, x, go, _wp_grid(grad_grid), GH, GW, kin, kout,
-                              int(has_offset), llt])
+            cout = groups * kout
+            # A bound on the rows of any cell's footprint (pixel_range spans 2*H/GH + 5).
+            rows = 2 * -(-H // GH) + 6
+            parts = _grid_grad_parts(inp.device, B, cout, GH * GW, rows)
+            per_part = -(-rows // parts)
+            partial = grad_grid if parts == 1 else grid.new_zeros(parts * B, *grid.shape[1:])
+            wp.launch(backward_grid_kernel, dim=(parts * B, cout, GH * GW), device=device,
+                      inputs=[gd, x, go, _wp_grid(partial), GH, GW, kin, kout,
+                              int(has_offset), llt, per_part])
+    if need_grid and parts > 1:
+        grad_grid = partial.view(parts, *grid.shape).sum(0)  # a fixed order: deterministic
     return grad_grid, grad_guide, grad_input

@@ -4,7 +4,7 @@ import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 
-from .conftest import FUSED
+from .conftest import FUSED, WARP
 from .helpers import assert_matches_reference
 from .strategies import op_cases
 
@@ -34,4 +34,18 @@ def test_float32_matches_reference(backend, device, case):
 def test_deep_grids_match_reference(backend, device, GD, mode):
     case = dict(B=2, groups=2, kin=2, kout=2, has_offset=True, mode=mode, GD=GD, GH=3, GW=4,
                 H=13, W=17, guide_range=(-0.2, 1.2), seed=GD)
+    assert_matches_reference(backend, device, case, torch.float64, tol=1e-12)
+
+
+# The Warp grid gradient splits each cell's footprint into row ranges ("parts") summed
+# afterwards where a GPU would otherwise get too few threads; the CPU takes one part, so
+# the split is forced here to test it on every device.
+@pytest.mark.parametrize("backend, device", WARP)
+@pytest.mark.parametrize("parts", [2, 3, 40])
+def test_warp_grid_gradient_in_row_parts_matches_reference(backend, device, parts, monkeypatch):
+    from bilateral_slice import _warp_kernels
+
+    monkeypatch.setattr(_warp_kernels, "_grid_grad_parts", lambda *args: parts)
+    case = dict(B=2, groups=2, kin=2, kout=2, has_offset=True, mode="hdrnet", GD=3, GH=3, GW=4,
+                H=29, W=17, guide_range=(-0.2, 1.2), seed=parts)
     assert_matches_reference(backend, device, case, torch.float64, tol=1e-12)
