@@ -1,9 +1,11 @@
 """Warp kernels of bilateral_slice (CPU and CUDA), with hand-written backward kernels.
 
 The same geometry as csrc/bilateral_slice/geometry.h (docs/semantics.md):
-- forward: one thread per pixel, the coefficients blended from the eight grid taps
+- forward: one thread per pixel (on a GPU, per pixel and chunk of groups where pixels
+  alone give too few threads), the coefficients blended from the eight grid taps
   channel by channel and applied at once, never stored;
-- backward_pixels: one thread per pixel for the input and guide gradients;
+- backward_pixels: the same threads for the input and guide gradients (a chunk's guide
+  gradient summed over chunks afterwards, in a fixed order);
 - backward_grid: a gather, one thread per (image, output channel, cell) summing the
   output channel's K grid channels over the pixels whose taps touch that cell, in a
   fixed order (on a GPU, over row ranges of the footprint summed afterwards): no
@@ -116,8 +118,9 @@ def depth_bins(grid: wp.array(dtype=Any, ndim=4), b: int, c: int, z0: int, z1: i
 @wp.kernel
 def forward_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dtype=Any, ndim=3),
                    inp: wp.array(dtype=Any, ndim=4), out: wp.array(dtype=Any, ndim=4),
-                   GH: int, GW: int, kin: int, kout: int, has_offset: int, llt: int):
-    b, y, x = wp.tid()
+                   GH: int, GW: int, kin: int, kout: int, has_offset: int, llt: int,
+                   groups_per_chunk: int):
+    chunk, b, y, x = wp.tid()
     GD = grid.shape[2]
     H = guide.shape[1]
     W = guide.shape[2]
@@ -125,26 +128,31 @@ def forward_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dtype=Any,
     y0, y1, ty, x0, x1, tx = pixel_cells(y, x, H, W, GH, GW, type(g_val)(1.0))
     z0, z1, wz0, wz1, dw0, dw1 = depth_taps(g_val, GD, llt)
     K = kin + has_offset
-    for co in range(out.shape[1]):
-        first = (co / kout) * kin
-        acc = type(g_val)(0.0)
-        for i in range(kin):
-            lo, hi = depth_bins(grid, b, co * K + i, z0, z1, y0, y1, x0, x1, ty, tx)
-            acc += (wz0 * lo + wz1 * hi) * inp[b, first + i, y, x]
-        if has_offset != 0:
-            lo, hi = depth_bins(grid, b, co * K + kin, z0, z1, y0, y1, x0, x1, ty, tx)
-            acc += wz0 * lo + wz1 * hi
-        out[b, co, y, x] = acc
+    g_begin = chunk * groups_per_chunk
+    g_end = wp.min(g_begin + groups_per_chunk, inp.shape[1] / kin)
+    for g in range(g_begin, g_end):
+        for o in range(kout):
+            co = g * kout + o
+            acc = type(g_val)(0.0)
+            for i in range(kin):
+                lo, hi = depth_bins(grid, b, co * K + i, z0, z1, y0, y1, x0, x1, ty, tx)
+                acc += (wz0 * lo + wz1 * hi) * inp[b, g * kin + i, y, x]
+            if has_offset != 0:
+                lo, hi = depth_bins(grid, b, co * K + kin, z0, z1, y0, y1, x0, x1, ty, tx)
+                acc += wz0 * lo + wz1 * hi
+            out[b, co, y, x] = acc
 
 
 @wp.kernel
 def backward_pixels_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dtype=Any, ndim=3),
                            inp: wp.array(dtype=Any, ndim=4), gout: wp.array(dtype=Any, ndim=4),
                            grad_input: wp.array(dtype=Any, ndim=4),
-                           grad_guide: wp.array(dtype=Any, ndim=3), kin: int, kout: int,
+                           guide_partial: wp.array(dtype=Any, ndim=4), kin: int, kout: int,
                            has_offset: int, llt: int, need_input: int, need_guide: int,
-                           GH: int, GW: int):
-    b, y, x = wp.tid()
+                           GH: int, GW: int, groups_per_chunk: int):
+    """One thread per (chunk of groups, image, pixel); the guide gradient of the chunk's
+    groups goes to guide_partial[chunk], summed over chunks by the caller."""
+    chunk, b, y, x = wp.tid()
     GD = grid.shape[2]
     H = guide.shape[1]
     W = guide.shape[2]
@@ -152,9 +160,10 @@ def backward_pixels_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dt
     y0, y1, ty, x0, x1, tx = pixel_cells(y, x, H, W, GH, GW, type(g_val)(1.0))
     z0, z1, wz0, wz1, dw0, dw1 = depth_taps(g_val, GD, llt)
     K = kin + has_offset
-    groups = inp.shape[1] / kin
+    g_begin = chunk * groups_per_chunk
+    g_end = wp.min(g_begin + groups_per_chunk, inp.shape[1] / kin)
     gg = type(g_val)(0.0)
-    for g in range(groups):
+    for g in range(g_begin, g_end):
         for i in range(K):
             v = type(g_val)(1.0)  # the offset "input"
             if i < kin:
@@ -171,7 +180,7 @@ def backward_pixels_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dt
             if need_input != 0 and i < kin:
                 grad_input[b, g * kin + i, y, x] = acc
     if need_guide != 0:
-        grad_guide[b, y, x] = gg
+        guide_partial[chunk, b, y, x] = gg
 
 
 @wp.func
@@ -245,16 +254,27 @@ def backward_grid_kernel(guide: wp.array(dtype=Any, ndim=3), inp: wp.array(dtype
                         partial[pb, c, z1, cell] = partial[pb, c, z1, cell] + wz1 * d * v
 
 
-# Threads the grid gradient aims at on a GPU: more parts (row ranges of a cell's footprint,
-# summed afterwards) where images, output channels and cells alone give too few.
+# Threads the kernels aim at on a GPU: the grid gradient splits each cell's footprint into
+# row ranges ("parts") and the per-pixel kernels split the groups into chunks, both summed
+# afterwards in a fixed order, where images x channels x cells (or x pixels) give too few
+# to hide memory latency. Warp runs a CPU launch as one loop: there, more threads only
+# cost partial sums.
 _GRID_GRAD_THREADS_CUDA = 1 << 17
+_PIXEL_THREADS_CUDA = 1 << 20
 
 
 def _grid_grad_parts(device, B, Cout, cells, footprint_rows):
     if device.type != "cuda":
-        return 1  # Warp runs a CPU launch as one loop: more threads only cost partials
+        return 1
     wanted = -(-_GRID_GRAD_THREADS_CUDA // max(1, B * Cout * cells))
     return max(1, min(wanted, footprint_rows))
+
+
+def _groups_per_chunk(device, pixels, groups):
+    if device.type != "cuda":
+        return groups
+    chunks = max(1, min(groups, -(-_PIXEL_THREADS_CUDA // max(1, pixels))))
+    return -(-groups // chunks)
 
 
 def _check_size(*tensors):
@@ -275,48 +295,66 @@ def _wp_grid(t):
     return _wp(t.detach().contiguous().flatten(3))
 
 
-def _stream_scope(device):
-    """Runs Warp on torch's current CUDA stream, so that ordering with torch holds."""
+_DTYPES = {torch.float32: wp.float32, torch.float64: wp.float64}
+_overloads = {}
+
+
+def _kernel(kernel, dtype):
+    """The kernel's overload for one dtype, resolved once: a launch of a generic kernel
+    would infer it from the arguments on every call, a large part of Warp's host time."""
+    key = (kernel.key, dtype)
+    if key not in _overloads:
+        arrays = {a.label: wp.array(dtype=_DTYPES[dtype], ndim=a.type.ndim)
+                  for a in kernel.adj.args if isinstance(a.type, wp.array)}
+        _overloads[key] = wp.overload(kernel, arrays)
+    return _overloads[key]
+
+
+_streams = {}
+
+
+def _launch(kernel, dim, device, dtype, inputs):
+    """Launches on torch's current stream (on a GPU), so that ordering with torch holds.
+    Warp's view of a torch stream is kept per stream: making one registers the stream
+    with Warp each time."""
     if device.type == "cuda":
-        return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(device)))
-    return _NullScope()
+        index = device.index if device.index is not None else torch.cuda.current_device()
+        torch_stream = torch.cuda.current_stream(index)
+        key = (index, torch_stream.cuda_stream)
+        if key not in _streams:
+            _streams[key] = wp.stream_from_torch(torch_stream)
+        stream = _streams[key]
+        wp.launch(_kernel(kernel, dtype), dim=dim, inputs=inputs, stream=stream)
+    else:
+        wp.launch(_kernel(kernel, dtype), dim=dim, inputs=inputs, device="cpu")
 
 
-class _NullScope:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-
-def _wp_device(device):
-    return f"cuda:{device.index if device.index is not None else torch.cuda.current_device()}" \
-        if device.type == "cuda" else "cpu"
+def _shape(grid, inp, groups, has_offset):
+    B, Cin, H, W = inp.shape
+    kin = Cin // groups
+    kout = grid.shape[1] // (groups * (kin + int(has_offset)))
+    return B, H, W, kin, kout
 
 
 def forward(grid, guide, inp, groups, has_offset, mode):
     _init(inp.device)
     _check_size(grid, guide, inp)
-    B, Cin, H, W = inp.shape
-    kin = Cin // groups
-    kout = grid.shape[1] // (groups * (kin + int(has_offset)))
+    B, H, W, kin, kout = _shape(grid, inp, groups, has_offset)
     out = inp.new_empty(B, groups * kout, H, W)
     if B == 0:
         return out
-    with _stream_scope(inp.device):
-        wp.launch(forward_kernel, dim=(B, H, W), device=_wp_device(inp.device),
-                  inputs=[_wp_grid(grid), _wp(guide), _wp(inp), _wp(out), grid.shape[3], grid.shape[4], kin, kout,
-                          int(has_offset), int(mode == "llt")])
+    per_chunk = _groups_per_chunk(inp.device, B * H * W, groups)
+    chunks = -(-groups // per_chunk)
+    _launch(forward_kernel, (chunks, B, H, W), inp.device, inp.dtype,
+            [_wp_grid(grid), _wp(guide), _wp(inp), _wp(out), grid.shape[3], grid.shape[4], kin,
+             kout, int(has_offset), int(mode == "llt"), per_chunk])
     return out
 
 
 def backward(gout, grid, guide, inp, groups, has_offset, mode, output_mask):
     _init(inp.device)
     _check_size(grid, guide, inp, gout)
-    B, Cin, H, W = inp.shape
-    kin = Cin // groups
-    kout = grid.shape[1] // (groups * (kin + int(has_offset)))
+    B, H, W, kin, kout = _shape(grid, inp, groups, has_offset)
     need_grid, need_guide, need_input = output_mask
     grad_grid = torch.zeros_like(grid, memory_format=torch.contiguous_format) if need_grid \
         else grid.new_empty(0)
@@ -326,29 +364,33 @@ def backward(gout, grid, guide, inp, groups, has_offset, mode, output_mask):
         else inp.new_empty(0)
     if B == 0:
         return grad_grid, grad_guide, grad_input
-    device = _wp_device(inp.device)
-    g, gd, x, go = _wp_grid(grid), _wp(guide), _wp(inp), _wp(gout.to(inp.dtype))
+    device, dtype = inp.device, inp.dtype
+    g, gd, x, go = _wp_grid(grid), _wp(guide), _wp(inp), _wp(gout.to(dtype))
     GH, GW = grid.shape[3], grid.shape[4]
     llt = int(mode == "llt")
-    with _stream_scope(inp.device):
-        if need_guide or need_input:
-            # Unused outputs still need arrays of the right rank: pass the inputs.
-            wp.launch(backward_pixels_kernel, dim=(B, H, W), device=device,
-                      inputs=[g, gd, x, go,
-                              _wp(grad_input) if need_input else x,
-                              _wp(grad_guide) if need_guide else gd,
-                              kin, kout, int(has_offset), llt, int(need_input), int(need_guide),
-                              GH, GW])
-        if need_grid:
-            cout = groups * kout
-            # A bound on the rows of any cell's footprint (pixel_range spans 2*H/GH + 5).
-            rows = 2 * -(-H // GH) + 6
-            parts = _grid_grad_parts(inp.device, B, cout, GH * GW, rows)
-            per_part = -(-rows // parts)
-            partial = grad_grid if parts == 1 else grid.new_zeros(parts * B, *grid.shape[1:])
-            wp.launch(backward_grid_kernel, dim=(parts * B, cout, GH * GW), device=device,
-                      inputs=[gd, x, go, _wp_grid(partial), GH, GW, kin, kout,
-                              int(has_offset), llt, per_part])
-    if need_grid and parts > 1:
-        grad_grid = partial.view(parts, *grid.shape).sum(0)  # a fixed order: deterministic
+    if need_grid:  # first: the longest kernel, whose run hides the next launch's host time
+        cout = groups * kout
+        # A bound on the rows of any cell's footprint (pixel_range spans 2*H/GH + 5).
+        rows = 2 * -(-H // GH) + 6
+        parts = _grid_grad_parts(device, B, cout, GH * GW, rows)
+        per_part = -(-rows // parts)
+        partial = grad_grid if parts == 1 else grid.new_zeros(parts * B, *grid.shape[1:])
+        _launch(backward_grid_kernel, (parts * B, cout, GH * GW), device, dtype,
+                [gd, x, go, _wp_grid(partial), GH, GW, kin, kout, int(has_offset), llt, per_part])
+        if parts > 1:
+            grad_grid = partial.view(parts, *grid.shape).sum(0)  # a fixed order: deterministic
+    if need_guide or need_input:
+        per_chunk = _groups_per_chunk(device, B * H * W, groups)
+        chunks = -(-groups // per_chunk)
+        guide_partial = None
+        if need_guide:
+            guide_partial = grad_guide.view(1, B, H, W) if chunks == 1 \
+                else guide.new_empty(chunks, B, H, W)
+        # Unused outputs still need arrays of the right rank: pass the input.
+        _launch(backward_pixels_kernel, (chunks, B, H, W), device, dtype,
+                [g, gd, x, go, _wp(grad_input) if need_input else x,
+                 _wp(guide_partial) if need_guide else x, kin, kout, int(has_offset), llt,
+                 int(need_input), int(need_guide), GH, GW, per_chunk])
+        if need_guide and chunks > 1:
+            torch.sum(guide_partial, 0, out=grad_guide)  # a fixed order: deterministic
     return grad_grid, grad_guide, grad_input

@@ -49,3 +49,18 @@ def test_warp_grid_gradient_in_row_parts_matches_reference(backend, device, part
     case = dict(B=2, groups=2, kin=2, kout=2, has_offset=True, mode="hdrnet", GD=3, GH=3, GW=4,
                 H=29, W=17, guide_range=(-0.2, 1.2), seed=parts)
     assert_matches_reference(backend, device, case, torch.float64, tol=1e-12)
+
+
+# The Warp per-pixel kernels split the groups into chunks of threads on a GPU where pixels
+# alone give too few (the guide gradient summed over chunks afterwards); the CPU takes one
+# chunk, so the split is forced here. Three groups in chunks of two leave a short last one.
+@pytest.mark.parametrize("backend, device", WARP)
+@pytest.mark.parametrize("groups_per_chunk", [1, 2])
+def test_warp_pixel_kernels_in_group_chunks_match_reference(backend, device, groups_per_chunk,
+                                                            monkeypatch):
+    from bilateral_slice import _warp_kernels
+
+    monkeypatch.setattr(_warp_kernels, "_groups_per_chunk", lambda *args: groups_per_chunk)
+    case = dict(B=2, groups=3, kin=2, kout=3, has_offset=True, mode="llt", GD=3, GH=3, GW=4,
+                H=11, W=9, guide_range=(-0.2, 1.2), seed=groups_per_chunk)
+    assert_matches_reference(backend, device, case, torch.float64, tol=1e-12)
