@@ -4,8 +4,7 @@ The same geometry as csrc/bilateral_slice/geometry.h (docs/semantics.md):
 - forward: one thread per pixel (on a GPU, per pixel and chunk of groups where pixels
   alone give too few threads), the coefficients blended from the eight grid taps
   channel by channel and applied at once, never stored;
-- backward_pixels: the same threads for the input and guide gradients (a chunk's guide
-  gradient summed over chunks afterwards, in a fixed order);
+- backward_pixels: one thread per pixel for the input and guide gradients;
 - backward_grid: a gather, one thread per (image, output channel, cell) summing the
   output channel's K grid channels over the pixels whose taps touch that cell, in a
   fixed order (on a GPU, over row ranges of the footprint summed afterwards): no
@@ -147,12 +146,10 @@ def forward_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dtype=Any,
 def backward_pixels_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dtype=Any, ndim=3),
                            inp: wp.array(dtype=Any, ndim=4), gout: wp.array(dtype=Any, ndim=4),
                            grad_input: wp.array(dtype=Any, ndim=4),
-                           guide_partial: wp.array(dtype=Any, ndim=4), kin: int, kout: int,
+                           grad_guide: wp.array(dtype=Any, ndim=3), kin: int, kout: int,
                            has_offset: int, llt: int, need_input: int, need_guide: int,
-                           GH: int, GW: int, groups_per_chunk: int):
-    """One thread per (chunk of groups, image, pixel); the guide gradient of the chunk's
-    groups goes to guide_partial[chunk], summed over chunks by the caller."""
-    chunk, b, y, x = wp.tid()
+                           GH: int, GW: int):
+    b, y, x = wp.tid()
     GD = grid.shape[2]
     H = guide.shape[1]
     W = guide.shape[2]
@@ -160,10 +157,9 @@ def backward_pixels_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dt
     y0, y1, ty, x0, x1, tx = pixel_cells(y, x, H, W, GH, GW, type(g_val)(1.0))
     z0, z1, wz0, wz1, dw0, dw1 = depth_taps(g_val, GD, llt)
     K = kin + has_offset
-    g_begin = chunk * groups_per_chunk
-    g_end = wp.min(g_begin + groups_per_chunk, inp.shape[1] / kin)
+    groups = inp.shape[1] / kin
     gg = type(g_val)(0.0)
-    for g in range(g_begin, g_end):
+    for g in range(groups):
         for i in range(K):
             v = type(g_val)(1.0)  # the offset "input"
             if i < kin:
@@ -180,7 +176,7 @@ def backward_pixels_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dt
             if need_input != 0 and i < kin:
                 grad_input[b, g * kin + i, y, x] = acc
     if need_guide != 0:
-        guide_partial[chunk, b, y, x] = gg
+        grad_guide[b, y, x] = gg
 
 
 @wp.func
@@ -254,12 +250,15 @@ def backward_grid_kernel(guide: wp.array(dtype=Any, ndim=3), inp: wp.array(dtype
                         partial[pb, c, z1, cell] = partial[pb, c, z1, cell] + wz1 * d * v
 
 
-# Threads the kernels aim at on a GPU: the grid gradient splits each cell's footprint into
-# row ranges ("parts") and the per-pixel kernels split the groups into chunks, both summed
-# afterwards in a fixed order, where images x channels x cells (or x pixels) give too few
-# to hide memory latency. Warp runs a CPU launch as one loop: there, more threads only
-# cost partial sums.
-_GRID_GRAD_THREADS_CUDA = 1 << 17
+# Threads the kernels aim at on a GPU where images x channels x cells (or x pixels) give
+# too few to hide memory latency: the grid gradient splits each cell's footprint into row
+# ranges ("parts", summed afterwards in a fixed order), of at least _MIN_ROWS_PER_PART
+# rows; the forward splits the groups into chunks. (Measured on an H100,
+# bench/results/NVIDIA-H100-80GB-HBM3/warp_threads_sweep.txt: shorter parts were slower at
+# HDRNet's large footprints; chunks made backward_pixels slower, so it has none.) Warp
+# runs a CPU launch as one loop: there, more threads only cost partial sums.
+_GRID_GRAD_THREADS_CUDA = 1 << 19
+_MIN_ROWS_PER_PART = 11
 _PIXEL_THREADS_CUDA = 1 << 20
 
 
@@ -267,7 +266,7 @@ def _grid_grad_parts(device, B, Cout, cells, footprint_rows):
     if device.type != "cuda":
         return 1
     wanted = -(-_GRID_GRAD_THREADS_CUDA // max(1, B * Cout * cells))
-    return max(1, min(wanted, footprint_rows))
+    return max(1, min(wanted, footprint_rows // _MIN_ROWS_PER_PART))
 
 
 def _groups_per_chunk(device, pixels, groups):
@@ -380,17 +379,9 @@ def backward(gout, grid, guide, inp, groups, has_offset, mode, output_mask):
         if parts > 1:
             grad_grid = partial.view(parts, *grid.shape).sum(0)  # a fixed order: deterministic
     if need_guide or need_input:
-        per_chunk = _groups_per_chunk(device, B * H * W, groups)
-        chunks = -(-groups // per_chunk)
-        guide_partial = None
-        if need_guide:
-            guide_partial = grad_guide.view(1, B, H, W) if chunks == 1 \
-                else guide.new_empty(chunks, B, H, W)
-        # Unused outputs still need arrays of the right rank: pass the input.
-        _launch(backward_pixels_kernel, (chunks, B, H, W), device, dtype,
+        # Unused outputs still need arrays of the right rank: pass the inputs.
+        _launch(backward_pixels_kernel, (B, H, W), device, dtype,
                 [g, gd, x, go, _wp(grad_input) if need_input else x,
-                 _wp(guide_partial) if need_guide else x, kin, kout, int(has_offset), llt,
-                 int(need_input), int(need_guide), GH, GW, per_chunk])
-        if need_guide and chunks > 1:
-            torch.sum(guide_partial, 0, out=grad_guide)  # a fixed order: deterministic
+                 _wp(grad_guide) if need_guide else gd, kin, kout, int(has_offset), llt,
+                 int(need_input), int(need_guide), GH, GW])
     return grad_grid, grad_guide, grad_input

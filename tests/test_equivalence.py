@@ -51,13 +51,13 @@ def test_warp_grid_gradient_in_row_parts_matches_reference(backend, device, part
     assert_matches_reference(backend, device, case, torch.float64, tol=1e-12)
 
 
-# The Warp per-pixel kernels split the groups into chunks of threads on a GPU where pixels
-# alone give too few (the guide gradient summed over chunks afterwards); the CPU takes one
-# chunk, so the split is forced here. Three groups in chunks of two leave a short last one.
+# The Warp forward splits the groups into chunks of threads on a GPU where pixels alone
+# give too few; the CPU takes one chunk, so the split is forced here. Three groups in
+# chunks of two leave a short last one.
 @pytest.mark.parametrize("backend, device", WARP)
 @pytest.mark.parametrize("groups_per_chunk", [1, 2])
-def test_warp_pixel_kernels_in_group_chunks_match_reference(backend, device, groups_per_chunk,
-                                                            monkeypatch):
+def test_warp_forward_in_group_chunks_matches_reference(backend, device, groups_per_chunk,
+                                                        monkeypatch):
     from bilateral_slice import _warp_kernels
 
     monkeypatch.setattr(_warp_kernels, "_groups_per_chunk", lambda *args: groups_per_chunk)

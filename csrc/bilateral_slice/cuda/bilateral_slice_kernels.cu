@@ -180,14 +180,12 @@ dim3 pixel_blocks(const SliceShape& s, int rows = 1) {
 constexpr int kCellPad = 4;
 constexpr size_t kStageBudget = 64 * 1024;
 
-// BILATERAL_SLICE_STAGE_KB overrides the budget: a tuning knob for bench.kernels (0
-// turns staging off; the device's per-block limit, 227 KB on Hopper, is the most).
-size_t stage_budget() {
-  static const size_t budget = [] {
-    const char* v = std::getenv("BILATERAL_SLICE_STAGE_KB");
-    return v ? static_cast<size_t>(std::strtoul(v, nullptr, 10)) * 1024 : kStageBudget;
-  }();
-  return budget;
+// BILATERAL_SLICE_STAGE_KB overrides the budget (default_bytes, which depends on the
+// kernel): a tuning knob for bench.kernels (0 turns staging off; the device's per-block
+// limit, 227 KB on Hopper, is the most).
+size_t stage_budget(size_t default_bytes = kStageBudget) {
+  static const char* v = std::getenv("BILATERAL_SLICE_STAGE_KB");
+  return v ? static_cast<size_t>(std::strtoul(v, nullptr, 10)) * 1024 : default_bytes;
 }
 
 struct Staging {
@@ -907,7 +905,7 @@ cudaError_t forward(const SliceShape& s, const T* grid_cl, const T* guide, const
                      : (st.enabled ? forward_kernel<T, A, 1, true> : forward_kernel<T, A, 1, false>);
   int rows = 1;
   if (aligned16(grid_cl)) {
-    const Staging two = staging_for<A>(s, sizeof(T), 2, std::min(stage_budget(), kTwoRowStageBudget));
+    const Staging two = staging_for<A>(s, sizeof(T), 2, stage_budget(kTwoRowStageBudget));
     const bool two_rows = forward_rows_setting() == 2 && two.enabled && s.H > kTileY;
     kernel = fixed_group_kernel(s, kernel, [&](auto kin, auto offset) {
       if (two_rows) {
