@@ -5,7 +5,6 @@ per-pixel backward and grid gradient are compared with the float64 reference. Th
 catches indexing, barrier and workspace mistakes that the nvcc compile check cannot;
 speed, warps and memory ordering are for the GPU suite on the device."""
 
-import os
 import re
 import shutil
 import subprocess
@@ -71,17 +70,6 @@ CASES = {
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_cuda_kernels_on_host_match_reference(harness, tmp_path, name):
-    _check_against_reference(harness, tmp_path, name)
-
-
-# The fixed-shape forward takes two pixel rows per thread where the taller staged window
-# fits (these two cases); the one-row kernel stays in use elsewhere, so it is forced here.
-@pytest.mark.parametrize("name", ["hdrnet-few-channels", "segments-of-4-rows"])
-def test_cuda_one_row_forward_on_host_matches_reference(harness, tmp_path, name):
-    _check_against_reference(harness, tmp_path, name, {"BILATERAL_SLICE_FORWARD_ROWS": "1"})
-
-
-def _check_against_reference(harness, tmp_path, name, env=None):
     case = dict(CASES[name], guide_range=(-0.2, 1.2), seed=len(name))
     grid, guide, inp, gout = make_tensors(case, torch.float64)
     for label, t in (("grid", grid), ("guide", guide), ("input", inp), ("grad_out", gout)):
@@ -91,8 +79,7 @@ def _check_against_reference(harness, tmp_path, name, env=None):
             inp.shape[1], case["groups"], case["kin"], case["kout"], int(case["has_offset"]),
             int(case["mode"] == "llt")]
     assert grid.shape[1] == case["groups"] * case["kout"] * K
-    done = subprocess.run([str(harness), *map(str, args)], cwd=tmp_path, capture_output=True, text=True,
-                          env={**os.environ, **(env or {})})
+    done = subprocess.run([str(harness), *map(str, args)], cwd=tmp_path, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
 
     leaves = [t.clone().requires_grad_() for t in (grid, guide, inp)]

@@ -167,12 +167,9 @@ __device__ __forceinline__ PixelTaps<A, I> pixel_taps(const SliceShape& s, const
 // allocation), a caller's already channel-last view need not be.
 bool aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
 
-// A pixel block is kTileX x (kTileY * rows) pixels: kTileX x kTileY threads, each taking
-// `rows` pixels a kTileY apart in a column.
-dim3 pixel_blocks(const SliceShape& s, int rows = 1) {
-  const int64_t tile_y = int64_t(kTileY) * rows;
+dim3 pixel_blocks(const SliceShape& s) {
   return dim3(static_cast<unsigned int>((s.W + kTileX - 1) / kTileX),
-              static_cast<unsigned int>((s.H + tile_y - 1) / tile_y), static_cast<unsigned int>(s.B));
+              static_cast<unsigned int>((s.H + kTileY - 1) / kTileY), static_cast<unsigned int>(s.B));
 }
 
 // Shared-memory staging of a block's grid window: most cells a 32x8 pixel block can
@@ -180,12 +177,14 @@ dim3 pixel_blocks(const SliceShape& s, int rows = 1) {
 constexpr int kCellPad = 4;
 constexpr size_t kStageBudget = 64 * 1024;
 
-// BILATERAL_SLICE_STAGE_KB overrides the budget (default_bytes, which depends on the
-// kernel): a tuning knob for bench.kernels (0 turns staging off; the device's per-block
-// limit, 227 KB on Hopper, is the most).
-size_t stage_budget(size_t default_bytes = kStageBudget) {
-  static const char* v = std::getenv("BILATERAL_SLICE_STAGE_KB");
-  return v ? static_cast<size_t>(std::strtoul(v, nullptr, 10)) * 1024 : default_bytes;
+// BILATERAL_SLICE_STAGE_KB overrides the budget: a tuning knob for bench.kernels (0
+// turns staging off; the device's per-block limit, 227 KB on Hopper, is the most).
+size_t stage_budget() {
+  static const size_t budget = [] {
+    const char* v = std::getenv("BILATERAL_SLICE_STAGE_KB");
+    return v ? static_cast<size_t>(std::strtoul(v, nullptr, 10)) * 1024 : kStageBudget;
+  }();
+  return budget;
 }
 
 struct Staging {
@@ -211,19 +210,18 @@ int64_t widest_window(int64_t tile, int64_t size, int64_t cells) {
 }
 
 template <typename A>
-Staging staging_for(const SliceShape& s, size_t elem, int rows = 1, size_t budget = stage_budget()) {
-  Staging st{widest_window<A>(int64_t(kTileY) * rows, s.H, s.GH), widest_window<A>(kTileX, s.W, s.GW), true};
-  st.enabled = st.bytes(s, elem) <= budget;
+Staging staging_for(const SliceShape& s, size_t elem) {
+  Staging st{widest_window<A>(kTileY, s.H, s.GH), widest_window<A>(kTileX, s.W, s.GW), true};
+  st.enabled = st.bytes(s, elem) <= stage_budget();
   return st;
 }
 
 // Copies the block's window into shared memory (all threads take part) and returns it.
 template <typename T, typename A>
-__device__ Window stage_window(const SliceShape& s, const T* __restrict__ grid_b, T* s_grid, int rows) {
-  const int64_t tile_y = int64_t(kTileY) * rows;
+__device__ Window stage_window(const SliceShape& s, const T* __restrict__ grid_b, T* s_grid) {
   const int64_t x_first = static_cast<int64_t>(blockIdx.x) * kTileX;
-  const int64_t y_first = static_cast<int64_t>(blockIdx.y) * tile_y;
-  const int64_t x_last = min(x_first + kTileX - 1, s.W - 1), y_last = min(y_first + tile_y - 1, s.H - 1);
+  const int64_t y_first = static_cast<int64_t>(blockIdx.y) * kTileY;
+  const int64_t x_last = min(x_first + kTileX - 1, s.W - 1), y_last = min(y_first + kTileY - 1, s.H - 1);
   Window w;
   w.x0 = spatial_taps<A>(x_first, s.W, s.GW).i0;
   w.y0 = spatial_taps<A>(y_first, s.H, s.GH).i0;
@@ -261,11 +259,11 @@ __device__ Window stage_window(const SliceShape& s, const T* __restrict__ grid_b
 // block's window of it copied into shared memory; win describes which.
 template <typename T, typename A, bool STAGED>
 __device__ __forceinline__ const T* block_grid(const SliceShape& s, const T* __restrict__ grid_cl,
-                                               unsigned char* smem, Window& win, int rows = 1) {
+                                               unsigned char* smem, Window& win) {
   const T* grid_b = grid_cl + static_cast<int64_t>(blockIdx.z) * s.GD * s.GH * s.GW * s.Cg;
   win = Window{0, 0, s.GH, s.GW, s.Cg};
   if (!STAGED) return grid_b;
-  win = stage_window<T, A>(s, grid_b, reinterpret_cast<T*>(smem), rows);
+  win = stage_window<T, A>(s, grid_b, reinterpret_cast<T*>(smem));
   return reinterpret_cast<const T*>(smem);
 }
 
@@ -319,69 +317,45 @@ __global__ void __launch_bounds__(kThreads)
 // once into registers, and each output channel's K = KIN + OFFSET coefficients are one
 // aligned run of the grid (16-byte loads for float), with none of the generic kernel's
 // per-channel bookkeeping (which made that one bound by integer instructions).
-// ROWS pixels per thread (a kTileY apart): the block's staged window then serves more
-// pixels, and each thread has ROWS independent chains of loads in flight.
-// (ROWS 1: at most 64 registers, four blocks per SM, as many as the staged window allows;
-// ROWS 2: at most 80, three blocks, as many as its taller window allows.)
-template <typename T, typename A, int KIN, bool OFFSET, bool STAGED, int ROWS>
-__global__ void __launch_bounds__(kThreads, ROWS == 1 ? 4 : 3)
+// (At most 64 registers: four blocks per SM, as many as the staged window allows.)
+template <typename T, typename A, int KIN, bool OFFSET, bool STAGED>
+__global__ void __launch_bounds__(kThreads, 4)
     forward_fixed_kernel(const SliceShape s, const T* __restrict__ grid_cl, const T* __restrict__ guide,
                          const T* __restrict__ input, T* __restrict__ out) {
   constexpr int K = KIN + (OFFSET ? 1 : 0);
   extern __shared__ __align__(16) unsigned char smem_raw[];
   const int64_t x = static_cast<int64_t>(blockIdx.x) * kTileX + threadIdx.x;
-  const int64_t y_first = static_cast<int64_t>(blockIdx.y) * kTileY * ROWS + threadIdx.y;
+  const int64_t y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
   const int64_t b = blockIdx.z;
   Window win;
-  const T* grid_b = block_grid<T, A, STAGED>(s, grid_cl, smem_raw, win, ROWS);
-  if (x >= s.W || y_first >= s.H) return;
-  const int64_t HW = s.H * s.W;
-  // Rows past the image's last take its last row's taps (inside the window) and store nothing.
-  int64_t p[ROWS];
-  bool inside[ROWS];
-  PixelTaps<A, window_index_t<STAGED>> t[ROWS];
-#pragma unroll
-  for (int r = 0; r < ROWS; ++r) {
-    const int64_t y = y_first + r * kTileY;
-    inside[r] = y < s.H;
-    p[r] = (inside[r] ? y : s.H - 1) * s.W + x;
-    t[r] = pixel_taps<A, window_index_t<STAGED>>(s, win, inside[r] ? y : s.H - 1, x,
-                                                  to_acc<A>(guide[b * HW + p[r]]));
-  }
-  const T* in = input + b * s.Cin * HW;
-  T* o_ptr = out + b * s.Cout * HW;
+  const T* grid_b = block_grid<T, A, STAGED>(s, grid_cl, smem_raw, win);
+  if (x >= s.W || y >= s.H) return;
+  const int64_t HW = s.H * s.W, p = y * s.W + x;
+  const auto t = pixel_taps<A, window_index_t<STAGED>>(s, win, y, x, to_acc<A>(guide[b * HW + p]));
+  const T* in = input + b * s.Cin * HW + p;
+  T* o_ptr = out + b * s.Cout * HW + p;
   const T* coef = grid_b;  // output channel co's run starts at co * K
   // (Loading the next group's inputs ahead, as backward_pixels_fixed does, spills
   // registers here under the 64-register bound.)
   for (int64_t g = 0; g < s.groups; ++g, in += KIN * HW) {
-    A v[ROWS][KIN];
+    A v[KIN];
 #pragma unroll
-    for (int r = 0; r < ROWS; ++r)
-#pragma unroll
-      for (int i = 0; i < KIN; ++i) v[r][i] = to_acc<A>(in[i * HW + p[r]]);
+    for (int i = 0; i < KIN; ++i) v[i] = to_acc<A>(in[i * HW]);
     for (int64_t o = 0; o < s.kout; ++o, coef += K, o_ptr += HW) {
-      A a[ROWS][K];
+      A a[K];
 #pragma unroll
-      for (int r = 0; r < ROWS; ++r)
-#pragma unroll
-        for (int k = 0; k < K; ++k) a[r][k] = A(0);
+      for (int k = 0; k < K; ++k) a[k] = A(0);
 #pragma unroll
       for (int tap = 0; tap < 8; ++tap) {
+        A val[K];
+        load_run<K, STAGED>(coef + t.off[tap], val);
 #pragma unroll
-        for (int r = 0; r < ROWS; ++r) {
-          A val[K];
-          load_run<K, STAGED>(coef + t[r].off[tap], val);
-#pragma unroll
-          for (int k = 0; k < K; ++k) a[r][k] += t[r].w[tap] * val[k];
-        }
+        for (int k = 0; k < K; ++k) a[k] += t.w[tap] * val[k];
       }
+      A acc = OFFSET ? a[K - 1] : A(0);
 #pragma unroll
-      for (int r = 0; r < ROWS; ++r) {
-        A acc = OFFSET ? a[r][K - 1] : A(0);
-#pragma unroll
-        for (int i = 0; i < KIN; ++i) acc += a[r][i] * v[r][i];
-        if (inside[r]) o_ptr[p[r]] = from_acc<T>(acc);
-      }
+      for (int i = 0; i < KIN; ++i) acc += a[i] * v[i];
+      *o_ptr = from_acc<T>(acc);
     }
   }
 }
@@ -880,50 +854,28 @@ Kernel fixed_group_kernel(const SliceShape& s, Kernel generic, Make make) {
 
 }  // namespace
 
-// Pixels per thread of the fixed forward kernel: 2 where the taller window of two rows
-// still fits three blocks per SM (a third of Hopper's 227 KB), else 1.
-// BILATERAL_SLICE_FORWARD_ROWS=1 keeps one (a knob for timing the two against each other).
-constexpr size_t kTwoRowStageBudget = 75 * 1024 + 512;
-
-int forward_rows_setting() {
-  static const int rows = [] {
-    const char* v = std::getenv("BILATERAL_SLICE_FORWARD_ROWS");
-    return v && std::strtol(v, nullptr, 10) == 1 ? 1 : 2;
-  }();
-  return rows;
-}
-
 template <typename T>
 cudaError_t forward(const SliceShape& s, const T* grid_cl, const T* guide, const T* input, T* out,
                     cudaStream_t stream) {
   if (s.B * s.H * s.W == 0) return cudaSuccess;
   using A = acc_t<T>;
   const dim3 threads(kTileX, kTileY);
-  Staging st = staging_for<A>(s, sizeof(T));
+  const Staging st = staging_for<A>(s, sizeof(T));
+  const size_t smem = st.bytes(s, sizeof(T));
   const bool vec4 = sizeof(T) == 4 && sizeof(A) == 4 && s.Cg % 4 == 0 && aligned16(grid_cl);
   auto kernel = vec4 ? (st.enabled ? forward_kernel<T, A, 4, true> : forward_kernel<T, A, 4, false>)
                      : (st.enabled ? forward_kernel<T, A, 1, true> : forward_kernel<T, A, 1, false>);
-  int rows = 1;
-  if (aligned16(grid_cl)) {
-    const Staging two = staging_for<A>(s, sizeof(T), 2, stage_budget(kTwoRowStageBudget));
-    const bool two_rows = forward_rows_setting() == 2 && two.enabled && s.H > kTileY;
+  if (aligned16(grid_cl))
     kernel = fixed_group_kernel(s, kernel, [&](auto kin, auto offset) {
-      if (two_rows) {
-        rows = 2;
-        st = two;
-        return forward_fixed_kernel<T, A, kin.value, offset.value, true, 2>;
-      }
-      return st.enabled ? forward_fixed_kernel<T, A, kin.value, offset.value, true, 1>
-                        : forward_fixed_kernel<T, A, kin.value, offset.value, false, 1>;
+      return st.enabled ? forward_fixed_kernel<T, A, kin.value, offset.value, true>
+                        : forward_fixed_kernel<T, A, kin.value, offset.value, false>;
     });
-  }
-  const size_t smem = st.bytes(s, sizeof(T));
   if (smem > 48 * 1024) {
     const cudaError_t e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
                                                static_cast<int>(smem));
     if (e != cudaSuccess) return e;
   }
-  kernel<<<pixel_blocks(s, rows), threads, smem, stream>>>(s, grid_cl, guide, input, out);
+  kernel<<<pixel_blocks(s), threads, smem, stream>>>(s, grid_cl, guide, input, out);
   return cudaGetLastError();
 }
 
