@@ -254,7 +254,7 @@ def backward_grid_kernel(guide: wp.array(dtype=Any, ndim=3), inp: wp.array(dtype
 # too few to hide memory latency: the grid gradient splits each cell's footprint into row
 # ranges ("parts", summed afterwards in a fixed order), of at least _MIN_ROWS_PER_PART
 # rows; the forward splits the groups into chunks. (Measured on an H100,
-# bench/results/NVIDIA-H100-80GB-HBM3/warp_threads_sweep.txt: shorter parts were slower at
+# bench/results/NVIDIA-H100-80GB-HBM3/warp_changes_ab.txt: shorter parts were slower at
 # HDRNet's large footprints; chunks made backward_pixels slower, so it has none.) Warp
 # runs a CPU launch as one loop: there, more threads only cost partial sums.
 _GRID_GRAD_THREADS_CUDA = 1 << 19
@@ -355,29 +355,29 @@ def backward(gout, grid, guide, inp, groups, has_offset, mode, output_mask):
     _check_size(grid, guide, inp, gout)
     B, H, W, kin, kout = _shape(grid, inp, groups, has_offset)
     need_grid, need_guide, need_input = output_mask
-    grad_grid = torch.zeros_like(grid, memory_format=torch.contiguous_format) if need_grid \
-        else grid.new_empty(0)
+    device, dtype = inp.device, inp.dtype
+    GH, GW = grid.shape[3], grid.shape[4]
+    # A bound on the rows of any cell's footprint (pixel_range spans 2*H/GH + 5).
+    rows = 2 * -(-H // GH) + 6
+    parts = _grid_grad_parts(device, B, groups * kout, GH * GW, rows)
+    grad_grid = grid.new_empty(0)
+    if need_grid:  # accumulated into: zeros (the parts' partial sums when there are several)
+        grad_grid = torch.zeros_like(grid, memory_format=torch.contiguous_format) if parts == 1 \
+            else grid.new_zeros(parts * B, *grid.shape[1:])
     grad_guide = torch.empty_like(guide, memory_format=torch.contiguous_format) if need_guide \
         else guide.new_empty(0)
     grad_input = torch.empty_like(inp, memory_format=torch.contiguous_format) if need_input \
         else inp.new_empty(0)
     if B == 0:
         return grad_grid, grad_guide, grad_input
-    device, dtype = inp.device, inp.dtype
     g, gd, x, go = _wp_grid(grid), _wp(guide), _wp(inp), _wp(gout.to(dtype))
-    GH, GW = grid.shape[3], grid.shape[4]
     llt = int(mode == "llt")
     if need_grid:  # first: the longest kernel, whose run hides the next launch's host time
-        cout = groups * kout
-        # A bound on the rows of any cell's footprint (pixel_range spans 2*H/GH + 5).
-        rows = 2 * -(-H // GH) + 6
-        parts = _grid_grad_parts(device, B, cout, GH * GW, rows)
-        per_part = -(-rows // parts)
-        partial = grad_grid if parts == 1 else grid.new_zeros(parts * B, *grid.shape[1:])
-        _launch(backward_grid_kernel, (parts * B, cout, GH * GW), device, dtype,
-                [gd, x, go, _wp_grid(partial), GH, GW, kin, kout, int(has_offset), llt, per_part])
+        _launch(backward_grid_kernel, (parts * B, groups * kout, GH * GW), device, dtype,
+                [gd, x, go, _wp_grid(grad_grid), GH, GW, kin, kout, int(has_offset), llt,
+                 -(-rows // parts)])
         if parts > 1:
-            grad_grid = partial.view(parts, *grid.shape).sum(0)  # a fixed order: deterministic
+            grad_grid = grad_grid.view(parts, *grid.shape).sum(0)  # a fixed order: deterministic
     if need_guide or need_input:
         # Unused outputs still need arrays of the right rank: pass the inputs.
         _launch(backward_pixels_kernel, (B, H, W), device, dtype,
