@@ -24,6 +24,24 @@ def op_cases(draw, max_hw=40, max_cell=8, max_k=8):
     )
 
 
+@st.composite
+def fixed_shape_cases(draw, max_hw=80, max_cell=8):
+    """Cases of the group shapes that the CUDA backend has compile-time kernels for (LLT's
+    2, 4 or 8 inputs a group without offset, HDRNet's 3 with), which op_cases reaches
+    rarely: with cells a few pixels wide they take the row-blending kernels (several
+    block rows and columns, partial ones, channel chunks shorter than 16)."""
+    kin, has_offset = draw(st.sampled_from([(2, False), (4, False), (8, False), (3, True)]))
+    return dict(
+        B=draw(st.integers(1, 3)), groups=draw(st.integers(1, 10)), kin=kin,
+        kout=draw(st.integers(1, 4)), has_offset=has_offset,
+        mode=draw(st.sampled_from(["hdrnet", "llt"])), GD=draw(st.integers(1, 4)),
+        GH=draw(st.integers(1, max_cell)), GW=draw(st.integers(1, max_cell)),
+        H=draw(st.integers(1, max_hw // 2)), W=draw(st.integers(1, max_hw)),
+        guide_range=draw(st.sampled_from([(0.0, 1.0), (-0.5, 1.5)])),
+        seed=draw(st.integers(0, 2**31 - 1)),
+    )
+
+
 def make_tensors(case, dtype=torch.float64, device="cpu"):
     g = torch.Generator().manual_seed(case["seed"])
     K = case["kin"] + int(case["has_offset"])

@@ -5,6 +5,7 @@ per-pixel backward and grid gradient are compared with the float64 reference. Th
 catches indexing, barrier and workspace mistakes that the nvcc compile check cannot;
 speed, warps and memory ordering are for the GPU suite on the device."""
 
+import os
 import re
 import shutil
 import subprocess
@@ -27,7 +28,7 @@ CXX = shutil.which("g++")
 def _host_source(text):
     """The kernel file as host C++: the simulation's header in place of CUDA's, shared
     memory from the simulation, launches as sim_launch calls."""
-    text = re.sub(r"#include <cuda_(bf16|fp16)\.h>\n", "", text)
+    text = re.sub(r"#include <cuda_(bf16|fp16|pipeline)\.h>\n", "", text)
     text = text.replace('#include "bilateral_slice_kernels.cuh"', '#include "cuda/bilateral_slice_kernels.cuh"')
     text = text.replace("extern __shared__ __align__(16) unsigned char smem_raw[];",
                         "unsigned char* smem_raw = sim_shared_memory;")
@@ -58,36 +59,74 @@ def harness(tmp_path_factory):
 
 # Shapes that take each path: one thread group per channel chunk (LLT's 256 channels) and
 # several (few channels), segments of several cell rows (B*GW >= 512 columns) and of one,
-# a deep grid (two passes over the depth bins), grids finer than the image.
+# a deep grid (two passes over the depth bins), grids finer than the image. The group
+# shapes with compile-time kernels and wide cells also take the row-blending pixel kernels
+# (ROW_BLENDING): with 2, 4 (HDRNet's 3 + offset) and 8 coefficients per output channel, a
+# last channel chunk shorter than 16, groups ending inside a chunk and more groups than
+# prefetch slots (kPrefetch = 4), several block columns and rows with partial ones (W not a
+# multiple of 32, H of 8).
 CASES = {
     "llt-256-channels": dict(B=1, groups=16, kin=4, kout=4, has_offset=False, mode="llt", GD=3, GH=4, GW=5, H=16, W=20),
     "hdrnet-few-channels": dict(B=2, groups=1, kin=3, kout=3, has_offset=True, mode="hdrnet", GD=8, GH=3, GW=4, H=13, W=11),
     "segments-of-4-rows": dict(B=2, groups=2, kin=4, kout=2, has_offset=False, mode="llt", GD=3, GH=7, GW=256, H=30, W=512),
     "deep-grid": dict(B=1, groups=2, kin=2, kout=2, has_offset=True, mode="llt", GD=11, GH=4, GW=4, H=30, W=33),
     "grid-finer-than-image": dict(B=2, groups=3, kin=2, kout=1, has_offset=True, mode="hdrnet", GD=2, GH=40, GW=3, H=37, W=1),
+    "rows-two-coefficients-short-chunk": dict(B=1, groups=6, kin=2, kout=3, has_offset=False, mode="llt", GD=2, GH=3, GW=9, H=21, W=75),
+    "rows-eight-coefficients": dict(B=2, groups=1, kin=8, kout=3, has_offset=False, mode="hdrnet", GD=4, GH=2, GW=6, H=11, W=40),
 }
+ROW_BLENDING = {"llt-256-channels", "hdrnet-few-channels", "rows-two-coefficients-short-chunk",
+                "rows-eight-coefficients"}
+# The pixel kernels' choices, by BILATERAL_SLICE_ROW_BLEND: "per-pixel" = without row
+# blending (0), "rows" = rows blended and each group's values prefetched with asynchronous
+# copies (1, the default), "rows-no-prefetch" = without the copies (2).
+ROW_MODES = {"per-pixel": {"BILATERAL_SLICE_ROW_BLEND": "0"}, "rows": {"BILATERAL_SLICE_ROW_BLEND": "1"},
+             "rows-no-prefetch": {"BILATERAL_SLICE_ROW_BLEND": "2"}}
 
 
-@pytest.mark.parametrize("name", list(CASES))
-def test_cuda_kernels_on_host_match_reference(harness, tmp_path, name):
-    case = dict(CASES[name], guide_range=(-0.2, 1.2), seed=len(name))
+def _run(harness, workdir, case, env_vars):
+    workdir.mkdir()
     grid, guide, inp, gout = make_tensors(case, torch.float64)
     for label, t in (("grid", grid), ("guide", guide), ("input", inp), ("grad_out", gout)):
-        t.numpy().tofile(tmp_path / label)
+        t.numpy().tofile(workdir / label)
     K = case["kin"] + int(case["has_offset"])
     args = [case["B"], grid.shape[1], case["GD"], case["GH"], case["GW"], case["H"], case["W"],
             inp.shape[1], case["groups"], case["kin"], case["kout"], int(case["has_offset"]),
             int(case["mode"] == "llt")]
     assert grid.shape[1] == case["groups"] * case["kout"] * K
-    done = subprocess.run([str(harness), *map(str, args)], cwd=tmp_path, capture_output=True, text=True)
+    env = dict(os.environ, **env_vars)
+    done = subprocess.run([str(harness), *map(str, args)], cwd=workdir, capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
+    return (grid, guide, inp, gout), {label: np.fromfile(workdir / label)
+                                      for label in ("out", "grad_grid", "grad_guide", "grad_input")}
+
+
+@pytest.mark.parametrize("row_mode", list(ROW_MODES))
+@pytest.mark.parametrize("name", list(CASES))
+def test_cuda_kernels_on_host_match_reference(harness, tmp_path, name, row_mode):
+    if row_mode != "per-pixel" and name not in ROW_BLENDING:
+        pytest.skip("this shape never takes the row-blending pixel kernels")
+    case = dict(CASES[name], guide_range=(-0.2, 1.2), seed=len(name))
+    (grid, guide, inp, gout), got = _run(harness, tmp_path / "run", case, ROW_MODES[row_mode])
 
     leaves = [t.clone().requires_grad_() for t in (grid, guide, inp)]
     ref = bilateral_slice_apply_reference(*leaves, case["groups"], case["has_offset"], case["mode"])
     ref_grads = torch.autograd.grad(ref, leaves, gout)
-    got = {label: np.fromfile(tmp_path / label) for label in ("out", "grad_grid", "grad_guide", "grad_input")}
     want = {"out": ref, "grad_grid": ref_grads[0], "grad_guide": ref_grads[1], "grad_input": ref_grads[2]}
     for label, w in want.items():
         w = w.detach().numpy().ravel()
         assert not np.isnan(got[label]).any(), f"{label}: elements left unwritten"
         np.testing.assert_allclose(got[label], w, rtol=1e-9, atol=1e-9, err_msg=label)
+
+
+@pytest.mark.parametrize("name", sorted(ROW_BLENDING))
+def test_row_blending_is_the_path_taken(harness, tmp_path, name):
+    # Blending along y first sums in another order: some output bits differ from the
+    # per-pixel kernels' where the row-blending kernels ran (the grid gradient's kernel is
+    # the same in both).
+    case = dict(CASES[name], guide_range=(-0.2, 1.2), seed=len(name))
+    _, plain = _run(harness, tmp_path / "plain", case, ROW_MODES["per-pixel"])
+    for mode in ("rows", "rows-no-prefetch"):
+        _, rows = _run(harness, tmp_path / mode, case, ROW_MODES[mode])
+        for label in ("out", "grad_input", "grad_guide"):
+            assert not np.array_equal(plain[label], rows[label]), f"{mode}, {label}: the row-blending kernels did not run"
+        np.testing.assert_array_equal(plain["grad_grid"], rows["grad_grid"])

@@ -1,15 +1,18 @@
 // Host simulation of the CUDA subset that csrc/bilateral_slice/cuda/*.cu uses, so that the
 // kernels' logic (indexing, barriers, shared-memory reuse) is tested on machines without a
 // GPU: one std::thread per CUDA thread, blocks one after another, __syncthreads as a
-// std::barrier, shared memory filled with garbage before each block. Timing, warps and
-// memory coherence are not simulated; the GPU suite on the device covers those.
+// std::barrier, __syncwarp as a barrier per warp, asynchronous copies that land when waited
+// for, shared memory filled with garbage before each block. Timing, lockstep execution and memory coherence are not simulated; the GPU
+// suite on the device covers those.
 #pragma once
+#include <algorithm>
 #include <barrier>
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <memory>
 #include <thread>
 #include <vector>
 
@@ -29,6 +32,33 @@ inline thread_local dim3 threadIdx, blockIdx;
 inline dim3 blockDim, gridDim;
 inline std::barrier<>* sim_block_barrier = nullptr;
 inline void __syncthreads() { sim_block_barrier->arrive_and_wait(); }
+// A barrier per warp of the block, for __syncwarp.
+inline std::unique_ptr<std::barrier<>>* sim_warp_barriers = nullptr;
+inline unsigned sim_thread_in_block() { return threadIdx.x + blockDim.x * (threadIdx.y + blockDim.y * threadIdx.z); }
+inline void __syncwarp(unsigned = 0xffffffffu) { sim_warp_barriers[sim_thread_in_block() / 32]->arrive_and_wait(); }
+// Asynchronous copies (cuda_pipeline.h): a thread's copies wait in committed groups and land
+// only when __pipeline_wait_prior(n) leaves n groups pending, so that reading a copy's
+// destination before waiting for it reads what was there before.
+struct SimCopy {
+  void* dst;
+  const void* src;
+  size_t bytes;
+};
+inline thread_local std::vector<SimCopy> sim_copies_open;
+inline thread_local std::vector<std::vector<SimCopy>> sim_copies_committed;
+inline void __pipeline_memcpy_async(void* dst, const void* src, size_t bytes, size_t = 0) {
+  sim_copies_open.push_back({dst, src, bytes});
+}
+inline void __pipeline_commit() {
+  sim_copies_committed.push_back(std::move(sim_copies_open));
+  sim_copies_open.clear();
+}
+inline void __pipeline_wait_prior(size_t n) {
+  while (sim_copies_committed.size() > n) {
+    for (const SimCopy& c : sim_copies_committed.front()) std::memcpy(c.dst, c.src, c.bytes);
+    sim_copies_committed.erase(sim_copies_committed.begin());
+  }
+}
 alignas(16) inline unsigned char sim_shared_memory[228 * 1024];  // Hopper's per-SM limit
 
 using cudaError_t = int;
@@ -69,6 +99,9 @@ void sim_launch(F kernel, dim3 grid, dim3 block, size_t smem, cudaStream_t, Args
         std::memset(sim_shared_memory, 0xFF, sizeof(sim_shared_memory));  // NaN as doubles
         std::barrier<> barrier(n);
         sim_block_barrier = &barrier;
+        std::vector<std::unique_ptr<std::barrier<>>> warp_barriers;
+        for (unsigned w = 0; w < n; w += 32) warp_barriers.push_back(std::make_unique<std::barrier<>>(std::min(32u, n - w)));
+        sim_warp_barriers = warp_barriers.data();
         std::vector<std::thread> threads;
         for (unsigned t = 0; t < n; ++t)
           threads.emplace_back([&, t] {
@@ -76,6 +109,7 @@ void sim_launch(F kernel, dim3 grid, dim3 block, size_t smem, cudaStream_t, Args
             threadIdx = dim3(t % block.x, (t / block.x) % block.y, t / (block.x * block.y));
             kernel(args...);
             barrier.arrive_and_drop();  // a thread that returns leaves the block's barriers
+            warp_barriers[t / 32]->arrive_and_drop();
           });
         for (auto& th : threads) th.join();
       }

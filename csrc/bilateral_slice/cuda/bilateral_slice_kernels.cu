@@ -8,7 +8,10 @@
 // grid copy, read with 16-byte loads where type and channel count allow (VEC = 4
 // floats); coefficients live in registers only. No integer division in the loops. The
 // group shapes of LLT and HDRNet have compile-time kernels (*_fixed_kernel): one aligned
-// run of K coefficients per output channel, a group's inputs in registers.
+// run of K coefficients per output channel, a group's inputs in registers. Where a block's
+// cells are wide, those shapes take the row-blending kernels (*_rows_kernel, below): each
+// warp (one pixel row) first blends its cells along y, so a pixel reads 4 taps, not 8,
+// and each group's per-pixel values arrive by asynchronous copies a few groups ahead.
 //
 // Grid gradient: a block sweeps the cell rows of one segment of one cell column gx and
 // takes, row by row, the pixels whose lower taps are (gy, gx), so each pixel is visited
@@ -22,6 +25,7 @@
 // the pixels' output gradients and inputs in shared memory, a warp per channel row.
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
+#include <cuda_pipeline.h>
 
 #include <algorithm>
 #include <cstdint>
@@ -216,9 +220,9 @@ Staging staging_for(const SliceShape& s, size_t elem) {
   return st;
 }
 
-// Copies the block's window into shared memory (all threads take part) and returns it.
-template <typename T, typename A>
-__device__ Window stage_window(const SliceShape& s, const T* __restrict__ grid_b, T* s_grid) {
+// The cells that the taps of this pixel block fall on (cell_stride left to the caller).
+template <typename A>
+__device__ __forceinline__ Window block_cells(const SliceShape& s) {
   const int64_t x_first = static_cast<int64_t>(blockIdx.x) * kTileX;
   const int64_t y_first = static_cast<int64_t>(blockIdx.y) * kTileY;
   const int64_t x_last = min(x_first + kTileX - 1, s.W - 1), y_last = min(y_first + kTileY - 1, s.H - 1);
@@ -227,6 +231,14 @@ __device__ Window stage_window(const SliceShape& s, const T* __restrict__ grid_b
   w.y0 = spatial_taps<A>(y_first, s.H, s.GH).i0;
   w.nx = spatial_taps<A>(x_last, s.W, s.GW).i1 - w.x0 + 1;
   w.ny = spatial_taps<A>(y_last, s.H, s.GH).i1 - w.y0 + 1;
+  w.cell_stride = 0;
+  return w;
+}
+
+// Copies the block's window into shared memory (all threads take part) and returns it.
+template <typename T, typename A>
+__device__ Window stage_window(const SliceShape& s, const T* __restrict__ grid_b, T* s_grid) {
+  Window w = block_cells<A>(s);
   w.cell_stride = s.Cg + kCellPad;
   const int Cg = static_cast<int>(s.Cg);
   const int cells = static_cast<int>(s.GD * w.ny * w.nx);
@@ -464,6 +476,315 @@ __global__ void __launch_bounds__(kThreads)
     }
   }
   if (grad_guide) grad_guide[b * HW + p] = from_acc<T>(gguide);
+}
+
+// Row blending, for the compile-time group shapes where a block's cells are wide (few
+// cells per pixel row): a block's warps are its pixel rows (kTileX = 32), and all pixels
+// of a row share their y taps. So each warp first blends, kRowChunk coefficient channels
+// at a time, the block's cells along y with its row's two taps into a buffer of its own,
+// [GD][nx][kRowStride] in the accumulator type, and its pixels then read 4 taps (two
+// depth bins x two cell columns) instead of 8: the per-pixel kernels are bound by these
+// shared-memory reads (8 taps x Cg values a pixel). The cells come from the channel-last
+// grid through L1 (staging the block's window first measured slower on the H100: 1.63
+// against 1.10 ms forward at llt-camera). Two buffers per warp: building the next chunk
+// never overwrites one that a lane may still read, one __syncwarp a chunk.
+constexpr int kRowChunk = 16;  // K (2, 4 or 8) divides it: a chunk holds whole output channels
+constexpr int kRowStride = kRowChunk + 4;  // a quarter-warp's different cells on different banks
+
+// A group's per-pixel values (its inputs; in the backward also its output gradients) are
+// copied into shared memory asynchronously kPrefetch groups ahead, so that more of the
+// memory traffic is in flight than one group's loads. Each lane copies its own pixel's
+// values and reads them back itself: no barrier, only the wait on its own copies.
+constexpr int kPrefetch = 4;
+
+// BILATERAL_SLICE_ROW_BLEND: 0 = never blend rows (the kernels above), 1 = blend rows and
+// prefetch (where the dtype allows 4- or 8-byte asynchronous copies), 2 = blend rows
+// without prefetching; a tuning knob for bench.kernels.
+int row_blend_mode() {
+  static const int mode = [] {
+    const char* v = std::getenv("BILATERAL_SLICE_ROW_BLEND");
+    const long m = v ? std::strtol(v, nullptr, 10) : 1;
+    return m == 0 || m == 2 ? static_cast<int>(m) : 1;
+  }();
+  return mode;
+}
+
+// Row blending pays where building a row's buffer (3 loads or stores per cell and
+// channel, shared by the row's 32 pixels) costs less than the 4 taps it saves a pixel.
+constexpr int64_t kRowMaxCells = 42;  // GD x nx: 3 * GD * nx * Cg / 32 < 4 * Cg
+
+// Shared memory of a block: each warp's two row buffers, then (prefetching) each warp's
+// kPrefetch slots of `per_group` values a lane.
+size_t row_buffer_bytes(const SliceShape& s, const Staging& st, size_t acc) {
+  return size_t(kTileY) * 2 * s.GD * st.nx * kRowStride * acc;
+}
+size_t prefetch_bytes(int per_group, size_t elem) { return size_t(kTileY) * kPrefetch * per_group * 32 * elem; }
+
+// How the warp's lanes split one chunk's cells: lane l takes channels [q*VB, q*VB + VB) of
+// cells l / per_cell, + step, + 2 step, ...; lanes past step * per_cell idle.
+struct RowSplit {
+  int per_cell, step, q, z, cx;
+  bool active;
+};
+template <int VB>
+__device__ __forceinline__ RowSplit row_split(int n_ch, int nx, int lane) {
+  RowSplit r;
+  r.per_cell = n_ch / VB;
+  r.step = 32 / r.per_cell;
+  const int cell = lane / r.per_cell;
+  r.q = lane - cell * r.per_cell;
+  r.active = cell < r.step;
+  r.z = cell / nx;
+  r.cx = cell - r.z * nx;
+  return r;
+}
+
+// Where a warp's row reads the cells it blends, in 32-bit offsets (row_plan checks that an
+// image's grid fits them): `lower` is the cell (depth 0, the row's lower grid row, the
+// block's first cell column), `upper` the step to the upper grid row; wy0 and wy1 the
+// row's y weights.
+template <typename T, typename A>
+struct RowSource {
+  const T* lower;
+  int upper, depth_step, cell_stride, nx, n_cells;
+  A wy0, wy1;
+};
+
+// Builds a warp's buffer for the chunk's channels [c0, c0 + n_ch) (the split's): every
+// depth bin and cell column of the block, blended along y.
+template <int VB, typename T, typename A>
+__device__ __forceinline__ void blend_rows(const RowSource<T, A>& r, const RowSplit& sp, int c0, A* buf) {
+  if (!sp.active) return;
+  const T* p = r.lower + c0 + sp.q * VB;
+  A* d = buf + sp.q * VB;
+  int z = sp.z, cx = sp.cx;
+  for (int cell = z * r.nx + cx; cell < r.n_cells; cell += sp.step) {
+    const int at = z * r.depth_step + cx * r.cell_stride;
+    A g0[VB], g1[VB];
+    load_run<VB, false>(p + at, g0);
+    load_run<VB, false>(p + at + r.upper, g1);
+#pragma unroll
+    for (int k = 0; k < VB; ++k) d[cell * kRowStride + k] = r.wy0 * g0[k] + r.wy1 * g1[k];
+    for (cx += sp.step; cx >= r.nx; cx -= r.nx) ++z;
+  }
+}
+
+// A pixel's 4 taps into its row's buffer: t = 2 * (upper depth bin) + (upper cell column).
+template <typename A>
+struct RowTaps {
+  int off[4];
+  A w[4];
+  A dw[4];
+};
+
+// What a row-blending kernel's warp sets up: where its row's cells come from, its two
+// buffers, its pixel's taps into them, its prefetch slots. Pixels past the image's right
+// edge (x >= W) take part in building and in the warp's barriers with the taps of the
+// last column.
+template <typename T, typename A>
+struct RowWarp {
+  RowSource<T, A> src;
+  A* buffers;
+  T* slots;
+  RowTaps<A> taps;
+};
+template <typename T, typename A>
+__device__ __forceinline__ RowWarp<T, A> row_warp(const SliceShape& s, const T* grid_b, unsigned char* smem,
+                                                  int per_group, int64_t x, int64_t y, A guide) {
+  const Window cells = block_cells<A>(s);
+  const Taps<A> ty = spatial_taps<A>(y, s.H, s.GH);
+  RowWarp<T, A> w;
+  RowSource<T, A>& r = w.src;
+  r.lower = grid_b + (ty.i0 * s.GW + cells.x0) * s.Cg;
+  r.upper = static_cast<int>((ty.i1 - ty.i0) * s.GW * s.Cg);
+  r.depth_step = static_cast<int>(s.GH * s.GW * s.Cg);
+  r.cell_stride = static_cast<int>(s.Cg);
+  r.nx = static_cast<int>(cells.nx);
+  r.n_cells = static_cast<int>(s.GD * cells.nx);
+  r.wy0 = ty.w0;
+  r.wy1 = ty.w1;
+  const int buffer = r.n_cells * kRowStride;
+  w.buffers = reinterpret_cast<A*>(smem) + threadIdx.y * 2 * buffer;
+  w.slots = reinterpret_cast<T*>(reinterpret_cast<A*>(smem) + kTileY * 2 * buffer) +
+            threadIdx.y * kPrefetch * per_group * 32;
+  const Taps<A> tx = spatial_taps<A>(x, s.W, s.GW);
+  const Taps<A> tz = depth_taps<A>(guide, s.GD, s.llt);
+#pragma unroll
+  for (int t = 0; t < 4; ++t) {
+    const int64_t z = (t & 2) ? tz.i1 : tz.i0, cx = ((t & 1) ? tx.i1 : tx.i0) - cells.x0;
+    const A wx = (t & 1) ? tx.w1 : tx.w0;
+    w.taps.off[t] = static_cast<int>((z * cells.nx + cx) * kRowStride);
+    w.taps.w[t] = ((t & 2) ? tz.w1 : tz.w0) * wx;
+    w.taps.dw[t] = ((t & 2) ? tz.dw1 : tz.dw0) * wx;
+  }
+  return w;
+}
+
+// A group's per-pixel values for one lane: NI channel rows from `a` (stride HW) then n_b
+// from `b`, either read now (PREFETCH false) or copied into the lane's slot for group g
+// (of kPrefetch) and read back later. issue() commits a copy group even when it copies
+// nothing, so that the count of groups in flight stays the same for every group.
+template <typename T, bool PREFETCH>
+struct GroupValues {
+  T* slots;  // [kPrefetch][per_group][32], this warp's
+  int per_group, lane;
+  __device__ __forceinline__ void issue(int g, bool exists, const T* a, int n_a, const T* b, int n_b,
+                                        int64_t HW) const {
+    if constexpr (PREFETCH) {
+      T* slot = slots + (g % kPrefetch) * per_group * 32 + lane;
+      if (exists) {
+        for (int i = 0; i < n_a; ++i) __pipeline_memcpy_async(slot + i * 32, a + i * HW, sizeof(T));
+        for (int i = 0; i < n_b; ++i) __pipeline_memcpy_async(slot + (n_a + i) * 32, b + i * HW, sizeof(T));
+      }
+      __pipeline_commit();
+    }
+  }
+  // Value i (< n_a: of a, else of b) of group g, whose copies issue(g) made kPrefetch
+  // groups earlier (the wait leaves the kPrefetch - 1 later groups in flight).
+  __device__ __forceinline__ void wait() const {
+    if constexpr (PREFETCH) __pipeline_wait_prior(kPrefetch - 1);
+  }
+  __device__ __forceinline__ T get(int g, int i, const T* a, int n_a, const T* b, int64_t HW) const {
+    if constexpr (PREFETCH) return slots[((g % kPrefetch) * per_group + i) * 32 + lane];
+    return i < n_a ? a[i * HW] : b[(i - n_a) * HW];
+  }
+};
+
+template <typename T, typename A, int KIN, bool OFFSET, bool PREFETCH>
+__global__ void __launch_bounds__(kThreads, 4)
+    forward_rows_kernel(const SliceShape s, const T* __restrict__ grid_cl, const T* __restrict__ guide,
+                        const T* __restrict__ input, T* __restrict__ out) {
+  constexpr int K = KIN + (OFFSET ? 1 : 0), VB = K < 4 ? K : 4;
+  extern __shared__ __align__(16) unsigned char smem_raw[];
+  const int64_t x = static_cast<int64_t>(blockIdx.x) * kTileX + threadIdx.x;
+  const int64_t y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
+  const int64_t b = blockIdx.z;
+  if (y >= s.H) return;  // the whole warp: no block-wide barrier in this kernel
+  const bool valid = x < s.W;
+  const int64_t HW = s.H * s.W, p = y * s.W + min(x, s.W - 1);
+  const T* grid_b = grid_cl + b * s.GD * s.GH * s.GW * s.Cg;
+  const RowWarp<T, A> rw = row_warp<T, A>(s, grid_b, smem_raw, KIN, min(x, s.W - 1), y, to_acc<A>(guide[b * HW + p]));
+  const RowSplit full = row_split<VB>(kRowChunk, rw.src.nx, threadIdx.x);
+  const int Cg = static_cast<int>(s.Cg), kout = static_cast<int>(s.kout), groups = static_cast<int>(s.groups);
+  const int buffer = rw.src.n_cells * kRowStride;
+  const T* in = input + b * s.Cin * HW + p;
+  T* o_ptr = out + b * s.Cout * HW + p;
+  const GroupValues<T, PREFETCH> gv{rw.slots, KIN, static_cast<int>(threadIdx.x)};
+  for (int g = 0; g < kPrefetch; ++g) gv.issue(g, g < groups, in + g * KIN * HW, KIN, nullptr, 0, HW);
+  A v[KIN];
+  int g = -1, o = kout;  // the current group and its output channel: at kout, the next group
+  for (int c0 = 0, chunk = 0; c0 < Cg; c0 += kRowChunk, ++chunk) {
+    const int n_ch = min(kRowChunk, Cg - c0);
+    A* buf = rw.buffers + (chunk & 1) * buffer;
+    blend_rows<VB>(rw.src, n_ch == kRowChunk ? full : row_split<VB>(n_ch, rw.src.nx, threadIdx.x), c0, buf);
+    __syncwarp();
+    for (int j = 0; j < n_ch; j += K, o_ptr += HW) {
+      if (o == kout) {
+        o = 0;
+        ++g;
+        const T* in_g = in + g * KIN * HW;
+        gv.wait();
+#pragma unroll
+        for (int i = 0; i < KIN; ++i) v[i] = valid ? to_acc<A>(gv.get(g, i, in_g, KIN, nullptr, HW)) : A(0);
+      }
+      A a[K];
+#pragma unroll
+      for (int k = 0; k < K; ++k) a[k] = A(0);
+#pragma unroll
+      for (int tap = 0; tap < 4; ++tap) {
+        A val[K];
+        load_run<K, true>(buf + rw.taps.off[tap] + j, val);
+#pragma unroll
+        for (int k = 0; k < K; ++k) a[k] += rw.taps.w[tap] * val[k];
+      }
+      A acc = OFFSET ? a[K - 1] : A(0);
+#pragma unroll
+      for (int i = 0; i < KIN; ++i) acc += a[i] * v[i];
+      if (valid) *o_ptr = from_acc<T>(acc);
+      if (++o == kout) {  // the group's slot is read (its values used): copy group g + kPrefetch into it
+        const int next = g + kPrefetch;
+        gv.issue(next, next < groups, in + next * KIN * HW, KIN, nullptr, 0, HW);
+      }
+    }
+  }
+}
+
+template <typename T, typename A, int KIN, bool OFFSET, bool PREFETCH>
+__global__ void __launch_bounds__(kThreads)
+    backward_pixels_rows_kernel(const SliceShape s, const T* __restrict__ grid_cl,
+                                const T* __restrict__ guide, const T* __restrict__ input,
+                                const T* __restrict__ grad_out, T* __restrict__ grad_input,
+                                T* __restrict__ grad_guide) {
+  constexpr int K = KIN + (OFFSET ? 1 : 0), VB = K < 4 ? K : 4;
+  extern __shared__ __align__(16) unsigned char smem_raw[];
+  const int64_t x = static_cast<int64_t>(blockIdx.x) * kTileX + threadIdx.x;
+  const int64_t y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
+  const int64_t b = blockIdx.z;
+  if (y >= s.H) return;  // the whole warp: no block-wide barrier in this kernel
+  const bool valid = x < s.W;
+  const int64_t HW = s.H * s.W, p = y * s.W + min(x, s.W - 1);
+  const int Cg = static_cast<int>(s.Cg), kout = static_cast<int>(s.kout), groups = static_cast<int>(s.groups);
+  const T* grid_b = grid_cl + b * s.GD * s.GH * s.GW * s.Cg;
+  const RowWarp<T, A> rw = row_warp<T, A>(s, grid_b, smem_raw, KIN + kout, min(x, s.W - 1), y,
+                                          to_acc<A>(guide[b * HW + p]));
+  const RowSplit full = row_split<VB>(kRowChunk, rw.src.nx, threadIdx.x);
+  const int buffer = rw.src.n_cells * kRowStride;
+  const T* in = input + b * s.Cin * HW + p;
+  const T* go = grad_out + b * s.Cout * HW + p;
+  T* gin = grad_input ? grad_input + b * s.Cin * HW + p : nullptr;
+  const GroupValues<T, PREFETCH> gv{rw.slots, KIN + kout, static_cast<int>(threadIdx.x)};
+  for (int g = 0; g < kPrefetch; ++g)
+    gv.issue(g, g < groups, in + g * KIN * HW, KIN, go + g * kout * HW, kout, HW);
+  A v[KIN], gsum[KIN], gguide = A(0);
+  int g = -1, o = kout;  // the current group and its output channel: at kout, the next group
+  for (int c0 = 0, chunk = 0; c0 < Cg; c0 += kRowChunk, ++chunk) {
+    const int n_ch = min(kRowChunk, Cg - c0);
+    A* buf = rw.buffers + (chunk & 1) * buffer;
+    blend_rows<VB>(rw.src, n_ch == kRowChunk ? full : row_split<VB>(n_ch, rw.src.nx, threadIdx.x), c0, buf);
+    __syncwarp();
+    for (int j = 0; j < n_ch; j += K) {
+      if (o == kout) {
+        o = 0;
+        ++g;
+        gv.wait();
+#pragma unroll
+        for (int i = 0; i < KIN; ++i) {
+          v[i] = valid ? to_acc<A>(gv.get(g, i, in + g * KIN * HW, KIN, go + g * kout * HW, HW)) : A(0);
+          gsum[i] = A(0);
+        }
+      }
+      const A gout = valid ? to_acc<A>(gv.get(g, KIN + o, in + g * KIN * HW, KIN, go + g * kout * HW, HW)) : A(0);
+      A a[K], da[K];
+#pragma unroll
+      for (int k = 0; k < K; ++k) a[k] = da[k] = A(0);
+#pragma unroll
+      for (int tap = 0; tap < 4; ++tap) {
+        A val[K];
+        load_run<K, true>(buf + rw.taps.off[tap] + j, val);
+#pragma unroll
+        for (int k = 0; k < K; ++k) {
+          a[k] += rw.taps.w[tap] * val[k];
+          da[k] += rw.taps.dw[tap] * val[k];
+        }
+      }
+#pragma unroll
+      for (int i = 0; i < KIN; ++i) {
+        gsum[i] += a[i] * gout;
+        gguide += da[i] * gout * v[i];
+      }
+      if (OFFSET) gguide += da[K - 1] * gout;
+      if (++o == kout) {
+        // The group's slot is read (its values used): copy group g + kPrefetch into it.
+        const int next = g + kPrefetch;
+        gv.issue(next, next < groups, in + next * KIN * HW, KIN, go + next * kout * HW, kout, HW);
+        if (gin && valid) {
+#pragma unroll
+          for (int i = 0; i < KIN; ++i) gin[(g * KIN + i) * HW] = from_acc<T>(gsum[i]);
+        }
+      }
+    }
+  }
+  if (grad_guide && valid) grad_guide[b * HW + p] = from_acc<T>(gguide);
 }
 
 // A pixel's ZC depth weights in shared memory, padded to whole 16-byte loads.
@@ -852,6 +1173,33 @@ Kernel fixed_group_kernel(const SliceShape& s, Kernel generic, Make make) {
   return generic;
 }
 
+bool has_fixed_kernel(const SliceShape& s) {
+  return fixed_group_kernel(s, false, [](auto, auto) { return true; });
+}
+
+// Whether the pixel kernels blend rows for this shape (see row_blend_mode), whether they
+// prefetch, and the shared memory they then take (per_group: values prefetched a group).
+struct RowPlan {
+  bool enabled, prefetch;
+  size_t smem;
+};
+template <typename A>
+RowPlan row_plan(const SliceShape& s, const Staging& st, const void* grid_cl, size_t elem, int64_t per_group) {
+  const int mode = row_blend_mode();
+  // (32-bit offsets into an image's grid: row_warp)
+  const bool fits = s.GD * s.GH * s.GW * s.Cg < (int64_t(1) << 31);
+  RowPlan r{mode != 0 && aligned16(grid_cl) && has_fixed_kernel(s) && s.GD * st.nx <= kRowMaxCells && fits,
+            mode == 1 && (elem == 4 || elem == 8), 0};
+  // (float at LLT's shapes: 35 KB forward, 51 KB backward; where prefetching does not
+  // fit, rows are blended without it)
+  const size_t budget = stage_budget() + 48 * 1024, rows = row_buffer_bytes(s, st, sizeof(A));
+  const size_t prefetch = prefetch_bytes(static_cast<int>(per_group), elem);
+  r.prefetch = r.prefetch && rows + prefetch <= budget;
+  r.smem = rows + (r.prefetch ? prefetch : 0);
+  r.enabled = r.enabled && r.smem <= budget;
+  return r;
+}
+
 }  // namespace
 
 template <typename T>
@@ -861,12 +1209,16 @@ cudaError_t forward(const SliceShape& s, const T* grid_cl, const T* guide, const
   using A = acc_t<T>;
   const dim3 threads(kTileX, kTileY);
   const Staging st = staging_for<A>(s, sizeof(T));
-  const size_t smem = st.bytes(s, sizeof(T));
+  const RowPlan rows = row_plan<A>(s, st, grid_cl, sizeof(T), s.kin);
+  const size_t smem = rows.enabled ? rows.smem : st.bytes(s, sizeof(T));
   const bool vec4 = sizeof(T) == 4 && sizeof(A) == 4 && s.Cg % 4 == 0 && aligned16(grid_cl);
   auto kernel = vec4 ? (st.enabled ? forward_kernel<T, A, 4, true> : forward_kernel<T, A, 4, false>)
                      : (st.enabled ? forward_kernel<T, A, 1, true> : forward_kernel<T, A, 1, false>);
   if (aligned16(grid_cl))
     kernel = fixed_group_kernel(s, kernel, [&](auto kin, auto offset) {
+      if (rows.enabled)
+        return rows.prefetch ? forward_rows_kernel<T, A, kin.value, offset.value, true>
+                             : forward_rows_kernel<T, A, kin.value, offset.value, false>;
       return st.enabled ? forward_fixed_kernel<T, A, kin.value, offset.value, true>
                         : forward_fixed_kernel<T, A, kin.value, offset.value, false>;
     });
@@ -885,10 +1237,14 @@ cudaError_t backward_pixels(const SliceShape& s, const T* grid_cl, const T* guid
   if (s.B * s.H * s.W == 0 || (!grad_input && !grad_guide)) return cudaSuccess;
   using A = acc_t<T>;
   const Staging st = staging_for<A>(s, sizeof(T));
-  const size_t smem = st.bytes(s, sizeof(T));
+  const RowPlan rows = row_plan<A>(s, st, grid_cl, sizeof(T), s.kin + s.kout);
+  const size_t smem = rows.enabled ? rows.smem : st.bytes(s, sizeof(T));
   auto kernel = st.enabled ? backward_pixels_kernel<T, A, true> : backward_pixels_kernel<T, A, false>;
   if (aligned16(grid_cl))
     kernel = fixed_group_kernel(s, kernel, [&](auto kin, auto offset) {
+      if (rows.enabled)
+        return rows.prefetch ? backward_pixels_rows_kernel<T, A, kin.value, offset.value, true>
+                             : backward_pixels_rows_kernel<T, A, kin.value, offset.value, false>;
       return st.enabled ? backward_pixels_fixed_kernel<T, A, kin.value, offset.value, true>
                         : backward_pixels_fixed_kernel<T, A, kin.value, offset.value, false>;
     });
