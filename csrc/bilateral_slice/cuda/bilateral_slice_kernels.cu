@@ -650,63 +650,96 @@ struct GroupValues {
   }
 };
 
-template <typename T, typename A, int KIN, bool OFFSET, bool PREFETCH>
-__global__ void __launch_bounds__(kThreads, 4)
-    forward_rows_kernel(const SliceShape s, const T* __restrict__ grid_cl, const T* __restrict__ guide,
-                        const T* __restrict__ input, T* __restrict__ out) {
-  constexpr int K = KIN + (OFFSET ? 1 : 0), VB = K < 4 ? K : 4;
-  extern __shared__ __align__(16) unsigned char smem_raw[];
+// A row-blending kernel's thread: its pixel (the last column's for x >= W) and image.
+struct RowPixel {
+  int64_t b, y, x, HW, p;  // x clamped into the image; p = y * W + x
+  bool valid;              // x < W: the pixel is the image's
+};
+__device__ __forceinline__ RowPixel row_pixel(const SliceShape& s) {
+  RowPixel px;
   const int64_t x = static_cast<int64_t>(blockIdx.x) * kTileX + threadIdx.x;
-  const int64_t y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
-  const int64_t b = blockIdx.z;
-  if (y >= s.H) return;  // the whole warp: no block-wide barrier in this kernel
-  const bool valid = x < s.W;
-  const int64_t HW = s.H * s.W, p = y * s.W + min(x, s.W - 1);
-  const T* grid_b = grid_cl + b * s.GD * s.GH * s.GW * s.Cg;
-  const RowWarp<T, A> rw = row_warp<T, A>(s, grid_b, smem_raw, KIN, min(x, s.W - 1), y, to_acc<A>(guide[b * HW + p]));
+  px.y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
+  px.b = blockIdx.z;
+  px.valid = x < s.W;
+  px.x = min(x, s.W - 1);
+  px.HW = s.H * s.W;
+  px.p = px.y * s.W + px.x;
+  return px;
+}
+
+// The chunks of a row-blending kernel: for each, the warp builds its buffer, then
+// output(coefficients) runs for each of the chunk's output channels in order, with the
+// channel's K coefficient columns at `coefficients` (offset by a tap's rw.taps.off).
+template <int K, typename T, typename A, typename Output>
+__device__ __forceinline__ void for_each_output(const SliceShape& s, const RowWarp<T, A>& rw, Output output) {
+  constexpr int VB = K < 4 ? K : 4;
   const RowSplit full = row_split<VB>(kRowChunk, rw.src.nx, threadIdx.x);
-  const int Cg = static_cast<int>(s.Cg), kout = static_cast<int>(s.kout), groups = static_cast<int>(s.groups);
-  const int buffer = rw.src.n_cells * kRowStride;
-  const T* in = input + b * s.Cin * HW + p;
-  T* o_ptr = out + b * s.Cout * HW + p;
-  const GroupValues<T, PREFETCH> gv{rw.slots, KIN, static_cast<int>(threadIdx.x)};
-  for (int g = 0; g < kPrefetch; ++g) gv.issue(g, g < groups, in + g * KIN * HW, KIN, nullptr, 0, HW);
-  A v[KIN];
-  int g = -1, o = kout;  // the current group and its output channel: at kout, the next group
+  const int Cg = static_cast<int>(s.Cg), buffer = rw.src.n_cells * kRowStride;
   for (int c0 = 0, chunk = 0; c0 < Cg; c0 += kRowChunk, ++chunk) {
     const int n_ch = min(kRowChunk, Cg - c0);
     A* buf = rw.buffers + (chunk & 1) * buffer;
     blend_rows<VB>(rw.src, n_ch == kRowChunk ? full : row_split<VB>(n_ch, rw.src.nx, threadIdx.x), c0, buf);
     __syncwarp();
-    for (int j = 0; j < n_ch; j += K, o_ptr += HW) {
-      if (o == kout) {
-        o = 0;
-        ++g;
-        const T* in_g = in + g * KIN * HW;
-        gv.wait();
+    for (int j = 0; j < n_ch; j += K) output(static_cast<const A*>(buf + j));
+  }
+}
+
+// The pixel's sliced coefficients of one output channel (a) and, with DERIVATIVE, their
+// derivatives with respect to the guide (da), from the chunk's buffer.
+template <int K, bool DERIVATIVE, typename A>
+__device__ __forceinline__ void slice_row_taps(const RowTaps<A>& taps, const A* coefficients, A (&a)[K], A (&da)[K]) {
 #pragma unroll
-        for (int i = 0; i < KIN; ++i) v[i] = valid ? to_acc<A>(gv.get(g, i, in_g, KIN, nullptr, HW)) : A(0);
-      }
-      A a[K];
+  for (int k = 0; k < K; ++k) a[k] = da[k] = A(0);
 #pragma unroll
-      for (int k = 0; k < K; ++k) a[k] = A(0);
+  for (int tap = 0; tap < 4; ++tap) {
+    A val[K];
+    load_run<K, true>(coefficients + taps.off[tap], val);
 #pragma unroll
-      for (int tap = 0; tap < 4; ++tap) {
-        A val[K];
-        load_run<K, true>(buf + rw.taps.off[tap] + j, val);
-#pragma unroll
-        for (int k = 0; k < K; ++k) a[k] += rw.taps.w[tap] * val[k];
-      }
-      A acc = OFFSET ? a[K - 1] : A(0);
-#pragma unroll
-      for (int i = 0; i < KIN; ++i) acc += a[i] * v[i];
-      if (valid) *o_ptr = from_acc<T>(acc);
-      if (++o == kout) {  // the group's slot is read (its values used): copy group g + kPrefetch into it
-        const int next = g + kPrefetch;
-        gv.issue(next, next < groups, in + next * KIN * HW, KIN, nullptr, 0, HW);
-      }
+    for (int k = 0; k < K; ++k) {
+      a[k] += taps.w[tap] * val[k];
+      if (DERIVATIVE) da[k] += taps.dw[tap] * val[k];
     }
   }
+}
+
+template <typename T, typename A, int KIN, bool OFFSET, bool PREFETCH>
+__global__ void __launch_bounds__(kThreads, 4)
+    forward_rows_kernel(const SliceShape s, const T* __restrict__ grid_cl, const T* __restrict__ guide,
+                        const T* __restrict__ input, T* __restrict__ out) {
+  constexpr int K = KIN + (OFFSET ? 1 : 0);
+  extern __shared__ __align__(16) unsigned char smem_raw[];
+  const RowPixel px = row_pixel(s);
+  if (px.y >= s.H) return;  // the whole warp: no block-wide barrier in this kernel
+  const int64_t HW = px.HW;
+  const RowWarp<T, A> rw = row_warp<T, A>(s, grid_cl + px.b * s.GD * s.GH * s.GW * s.Cg, smem_raw, KIN, px.x, px.y,
+                                          to_acc<A>(guide[px.b * HW + px.p]));
+  const int kout = static_cast<int>(s.kout), groups = static_cast<int>(s.groups);
+  const T* in = input + px.b * s.Cin * HW + px.p;
+  T* o_ptr = out + px.b * s.Cout * HW + px.p;
+  const GroupValues<T, PREFETCH> gv{rw.slots, KIN, static_cast<int>(threadIdx.x)};
+  for (int g = 0; g < kPrefetch; ++g) gv.issue(g, g < groups, in + g * KIN * HW, KIN, nullptr, 0, HW);
+  A v[KIN];
+  int g = -1, o = kout;  // the current group and its output channel: at kout, the next group
+  for_each_output<K>(s, rw, [&](const A* coefficients) {
+    if (o == kout) {
+      o = 0;
+      ++g;
+      gv.wait();
+#pragma unroll
+      for (int i = 0; i < KIN; ++i) v[i] = px.valid ? to_acc<A>(gv.get(g, i, in + g * KIN * HW, KIN, nullptr, HW)) : A(0);
+    }
+    A a[K], unused[K];
+    slice_row_taps<K, false>(rw.taps, coefficients, a, unused);
+    A acc = OFFSET ? a[K - 1] : A(0);
+#pragma unroll
+    for (int i = 0; i < KIN; ++i) acc += a[i] * v[i];
+    if (px.valid) *o_ptr = from_acc<T>(acc);
+    o_ptr += HW;
+    if (++o == kout) {  // the group's slot is read (its values used): copy group g + kPrefetch into it
+      const int next = g + kPrefetch;
+      gv.issue(next, next < groups, in + next * KIN * HW, KIN, nullptr, 0, HW);
+    }
+  });
 }
 
 template <typename T, typename A, int KIN, bool OFFSET, bool PREFETCH>
@@ -715,76 +748,53 @@ __global__ void __launch_bounds__(kThreads)
                                 const T* __restrict__ guide, const T* __restrict__ input,
                                 const T* __restrict__ grad_out, T* __restrict__ grad_input,
                                 T* __restrict__ grad_guide) {
-  constexpr int K = KIN + (OFFSET ? 1 : 0), VB = K < 4 ? K : 4;
+  constexpr int K = KIN + (OFFSET ? 1 : 0);
   extern __shared__ __align__(16) unsigned char smem_raw[];
-  const int64_t x = static_cast<int64_t>(blockIdx.x) * kTileX + threadIdx.x;
-  const int64_t y = static_cast<int64_t>(blockIdx.y) * kTileY + threadIdx.y;
-  const int64_t b = blockIdx.z;
-  if (y >= s.H) return;  // the whole warp: no block-wide barrier in this kernel
-  const bool valid = x < s.W;
-  const int64_t HW = s.H * s.W, p = y * s.W + min(x, s.W - 1);
-  const int Cg = static_cast<int>(s.Cg), kout = static_cast<int>(s.kout), groups = static_cast<int>(s.groups);
-  const T* grid_b = grid_cl + b * s.GD * s.GH * s.GW * s.Cg;
-  const RowWarp<T, A> rw = row_warp<T, A>(s, grid_b, smem_raw, KIN + kout, min(x, s.W - 1), y,
-                                          to_acc<A>(guide[b * HW + p]));
-  const RowSplit full = row_split<VB>(kRowChunk, rw.src.nx, threadIdx.x);
-  const int buffer = rw.src.n_cells * kRowStride;
-  const T* in = input + b * s.Cin * HW + p;
-  const T* go = grad_out + b * s.Cout * HW + p;
-  T* gin = grad_input ? grad_input + b * s.Cin * HW + p : nullptr;
+  const RowPixel px = row_pixel(s);
+  if (px.y >= s.H) return;  // the whole warp: no block-wide barrier in this kernel
+  const int64_t HW = px.HW;
+  const int kout = static_cast<int>(s.kout), groups = static_cast<int>(s.groups);
+  const RowWarp<T, A> rw = row_warp<T, A>(s, grid_cl + px.b * s.GD * s.GH * s.GW * s.Cg, smem_raw, KIN + kout,
+                                          px.x, px.y, to_acc<A>(guide[px.b * HW + px.p]));
+  const T* in = input + px.b * s.Cin * HW + px.p;
+  const T* go = grad_out + px.b * s.Cout * HW + px.p;
+  T* gin = grad_input ? grad_input + px.b * s.Cin * HW + px.p : nullptr;
   const GroupValues<T, PREFETCH> gv{rw.slots, KIN + kout, static_cast<int>(threadIdx.x)};
   for (int g = 0; g < kPrefetch; ++g)
     gv.issue(g, g < groups, in + g * KIN * HW, KIN, go + g * kout * HW, kout, HW);
   A v[KIN], gsum[KIN], gguide = A(0);
   int g = -1, o = kout;  // the current group and its output channel: at kout, the next group
-  for (int c0 = 0, chunk = 0; c0 < Cg; c0 += kRowChunk, ++chunk) {
-    const int n_ch = min(kRowChunk, Cg - c0);
-    A* buf = rw.buffers + (chunk & 1) * buffer;
-    blend_rows<VB>(rw.src, n_ch == kRowChunk ? full : row_split<VB>(n_ch, rw.src.nx, threadIdx.x), c0, buf);
-    __syncwarp();
-    for (int j = 0; j < n_ch; j += K) {
-      if (o == kout) {
-        o = 0;
-        ++g;
-        gv.wait();
-#pragma unroll
-        for (int i = 0; i < KIN; ++i) {
-          v[i] = valid ? to_acc<A>(gv.get(g, i, in + g * KIN * HW, KIN, go + g * kout * HW, HW)) : A(0);
-          gsum[i] = A(0);
-        }
-      }
-      const A gout = valid ? to_acc<A>(gv.get(g, KIN + o, in + g * KIN * HW, KIN, go + g * kout * HW, HW)) : A(0);
-      A a[K], da[K];
-#pragma unroll
-      for (int k = 0; k < K; ++k) a[k] = da[k] = A(0);
-#pragma unroll
-      for (int tap = 0; tap < 4; ++tap) {
-        A val[K];
-        load_run<K, true>(buf + rw.taps.off[tap] + j, val);
-#pragma unroll
-        for (int k = 0; k < K; ++k) {
-          a[k] += rw.taps.w[tap] * val[k];
-          da[k] += rw.taps.dw[tap] * val[k];
-        }
-      }
+  for_each_output<K>(s, rw, [&](const A* coefficients) {
+    if (o == kout) {
+      o = 0;
+      ++g;
+      gv.wait();
 #pragma unroll
       for (int i = 0; i < KIN; ++i) {
-        gsum[i] += a[i] * gout;
-        gguide += da[i] * gout * v[i];
-      }
-      if (OFFSET) gguide += da[K - 1] * gout;
-      if (++o == kout) {
-        // The group's slot is read (its values used): copy group g + kPrefetch into it.
-        const int next = g + kPrefetch;
-        gv.issue(next, next < groups, in + next * KIN * HW, KIN, go + next * kout * HW, kout, HW);
-        if (gin && valid) {
-#pragma unroll
-          for (int i = 0; i < KIN; ++i) gin[(g * KIN + i) * HW] = from_acc<T>(gsum[i]);
-        }
+        v[i] = px.valid ? to_acc<A>(gv.get(g, i, in + g * KIN * HW, KIN, go + g * kout * HW, HW)) : A(0);
+        gsum[i] = A(0);
       }
     }
-  }
-  if (grad_guide && valid) grad_guide[b * HW + p] = from_acc<T>(gguide);
+    const A gout = px.valid ? to_acc<A>(gv.get(g, KIN + o, in + g * KIN * HW, KIN, go + g * kout * HW, HW)) : A(0);
+    A a[K], da[K];
+    slice_row_taps<K, true>(rw.taps, coefficients, a, da);
+#pragma unroll
+    for (int i = 0; i < KIN; ++i) {
+      gsum[i] += a[i] * gout;
+      gguide += da[i] * gout * v[i];
+    }
+    if (OFFSET) gguide += da[K - 1] * gout;
+    if (++o == kout) {
+      // The group's slot is read (its values used): copy group g + kPrefetch into it.
+      const int next = g + kPrefetch;
+      gv.issue(next, next < groups, in + next * KIN * HW, KIN, go + next * kout * HW, kout, HW);
+      if (gin && px.valid) {
+#pragma unroll
+        for (int i = 0; i < KIN; ++i) gin[(g * KIN + i) * HW] = from_acc<T>(gsum[i]);
+      }
+    }
+  });
+  if (grad_guide && px.valid) grad_guide[px.b * HW + px.p] = from_acc<T>(gguide);
 }
 
 // A pixel's ZC depth weights in shared memory, padded to whole 16-byte loads.
