@@ -620,7 +620,7 @@ __device__ __forceinline__ RowWarp<T, A> row_warp(const SliceShape& s, const T* 
   return w;
 }
 
-// A group's per-pixel values for one lane: NI channel rows from `a` (stride HW) then n_b
+// A group's per-pixel values for one lane: n_a channel rows from `a` (stride HW) then n_b
 // from `b`, either read now (PREFETCH false) or copied into the lane's slot for group g
 // (of kPrefetch) and read back later. issue() commits a copy group even when it copies
 // nothing, so that the count of groups in flight stays the same for every group.
