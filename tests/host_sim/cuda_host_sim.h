@@ -2,8 +2,8 @@
 // kernels' logic (indexing, barriers, shared-memory reuse) is tested on machines without a
 // GPU: one std::thread per CUDA thread, blocks one after another, __syncthreads as a
 // std::barrier, __syncwarp as a barrier per warp, asynchronous copies that land when waited
-// for, shared memory filled with garbage before each block. Timing, lockstep execution and memory coherence are not simulated; the GPU
-// suite on the device covers those.
+// for, shared memory filled with garbage before each block. Timing, lockstep execution and
+// memory coherence are not simulated; the GPU suite on the device covers those.
 #pragma once
 #include <algorithm>
 #include <barrier>
