@@ -16,12 +16,17 @@ def main():
     device = torch.device("cuda")
     fn = op.peer(backend, device)
     leaves, gout = op.make_inputs(cfg, device, torch.float32, seed=0)
-    for _ in range(3):
+    def step():
+        for t in leaves:  # fresh gradients: accumulating into .grad would add a kernel of its own
+            t.grad = None
         fn(*leaves, cfg).backward(gout)
+
+    for _ in range(3):
+        step()
     torch.cuda.synchronize()
     with profile(activities=[ProfilerActivity.CUDA]) as prof:
         for _ in range(5):
-            fn(*leaves, cfg).backward(gout)
+            step()
         torch.cuda.synchronize()
     print(f"{cfg.label()} / {backend}: per-kernel CUDA time over 5 forward+backward")
     print(prof.key_averages().table(sort_by="cuda_time_total", row_limit=12, max_name_column_width=70))

@@ -78,9 +78,10 @@ ROW_BLENDING = {"llt-256-channels", "hdrnet-few-channels", "rows-two-coefficient
                 "rows-eight-coefficients"}
 # The pixel kernels' choices, by BILATERAL_SLICE_ROW_BLEND: "per-pixel" = without row
 # blending (0), "rows" = rows blended and each group's values prefetched with asynchronous
-# copies (1, the default), "rows-no-prefetch" = without the copies (2).
+# copies (1, the default), "rows-no-prefetch" = without the copies (2), and there the grid
+# gradient without its asynchronous copies too (BILATERAL_SLICE_GRID_PREFETCH=0).
 ROW_MODES = {"per-pixel": {"BILATERAL_SLICE_ROW_BLEND": "0"}, "rows": {"BILATERAL_SLICE_ROW_BLEND": "1"},
-             "rows-no-prefetch": {"BILATERAL_SLICE_ROW_BLEND": "2"}}
+             "rows-no-prefetch": {"BILATERAL_SLICE_ROW_BLEND": "2", "BILATERAL_SLICE_GRID_PREFETCH": "0"}}
 
 
 def _run(harness, workdir, case, env_vars):
@@ -118,11 +119,23 @@ def test_cuda_kernels_on_host_match_reference(harness, tmp_path, name, row_mode)
         np.testing.assert_allclose(got[label], w, rtol=1e-9, atol=1e-9, err_msg=label)
 
 
+@pytest.mark.parametrize("name", sorted(set(CASES) - ROW_BLENDING))
+def test_grid_gradient_without_prefetch_gives_the_same_bits(harness, tmp_path, name):
+    # The shapes whose rounds cross cell rows, segments and depth passes (and skip rows
+    # without pixels): the grid gradient staging its rounds without asynchronous copies
+    # sums in the same order as with them. (The row-blending shapes check this below.)
+    case = dict(CASES[name], guide_range=(-0.2, 1.2), seed=len(name))
+    _, prefetched = _run(harness, tmp_path / "prefetch", case, {})
+    _, loaded = _run(harness, tmp_path / "loads", case, {"BILATERAL_SLICE_GRID_PREFETCH": "0"})
+    np.testing.assert_array_equal(prefetched["grad_grid"], loaded["grad_grid"])
+    assert not np.isnan(loaded["grad_grid"]).any()
+
+
 @pytest.mark.parametrize("name", sorted(ROW_BLENDING))
 def test_row_blending_is_the_path_taken(harness, tmp_path, name):
     # Blending along y first sums in another order: some output bits differ from the
-    # per-pixel kernels' where the row-blending kernels ran (the grid gradient's kernel is
-    # the same in both).
+    # per-pixel kernels' where the row-blending kernels ran (the grid gradient sums in the
+    # same order with and without its asynchronous copies: same bits).
     case = dict(CASES[name], guide_range=(-0.2, 1.2), seed=len(name))
     _, plain = _run(harness, tmp_path / "plain", case, ROW_MODES["per-pixel"])
     for mode in ("rows", "rows-no-prefetch"):

@@ -22,7 +22,8 @@
 // cell's own column and its left neighbour add); a small kernel sums the sides and the
 // segment boundaries' carried rows in a fixed order while transposing into grad_grid's
 // layout. No atomics, no read-modify-write: the same bits every run. Each round stages
-// the pixels' output gradients and inputs in shared memory, a warp per channel row.
+// the pixels' output gradients and inputs in shared memory, a warp per channel row (in
+// float and double by asynchronous copies, one round ahead of the sums).
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
 #include <cuda_pipeline.h>
@@ -810,12 +811,16 @@ constexpr int kMaxStagePixels = 128;
 struct GridGradLayout {
   int channels, parts, pixels, zc, stage_co, stage_ci;
   int threads() const { return channels * parts; }
-  size_t smem_bytes(size_t acc) const {
-    const size_t stage = size_t(pixels) * sizeof(int64_t) +
+  // One round's staging buffer (pixel offsets, xy and depth weights, the channel rows),
+  // a whole number of 16-byte units so that the next buffer is aligned too.
+  BS_HOST_DEVICE size_t stage_bytes(size_t acc) const {
+    const size_t bytes = size_t(pixels) * sizeof(int64_t) +
                          (size_t(pixels) * (4 + padded_depth(zc)) + size_t(stage_co + stage_ci) * (pixels + 1)) * acc;
-    const size_t reduce = parts > 1 ? size_t(parts) * 2 * zc * channels * acc : 0;
-    return std::max(stage, reduce);
+    return (bytes + 15) / 16 * 16;
   }
+  BS_HOST_DEVICE size_t reduce_bytes(size_t acc) const { return parts > 1 ? size_t(parts) * 2 * zc * channels * acc : 0; }
+  // `buffers` staging buffers, then the parts' reduction space.
+  size_t smem_bytes(size_t acc, int buffers) const { return buffers * stage_bytes(acc) + reduce_bytes(acc); }
 };
 
 // Output channels [co_lo, co_lo + n_co) and input channels [ci_lo, ci_lo + n_ci) that the
@@ -832,7 +837,7 @@ BS_HOST_DEVICE ChunkChannels chunk_channels(const SliceShape& s, int64_t c_begin
 int depth_chunk(int64_t GD) { return GD <= 1 ? 1 : GD <= 2 ? 2 : GD <= 3 ? 3 : GD <= 4 ? 4 : 8; }
 
 GridGradLayout grid_grad_layout(const SliceShape& s, size_t acc) {
-  const size_t budget = 48 * 1024;
+  const size_t budget = 48 * 1024;  // per staging buffer, and for the parts' reduction
   const int64_t chunks = (s.Cg + kThreads - 1) / kThreads;
   GridGradLayout l{static_cast<int>((s.Cg + chunks - 1) / chunks), 1, kMaxStagePixels, depth_chunk(s.GD), 0, 0};
   for (int64_t c = 0; c < s.Cg; c += l.channels) {
@@ -840,13 +845,13 @@ GridGradLayout grid_grad_layout(const SliceShape& s, size_t acc) {
     l.stage_co = std::max(l.stage_co, static_cast<int>(cc.n_co));
     l.stage_ci = std::max(l.stage_ci, static_cast<int>(cc.n_ci));
   }
-  while (l.pixels > 4 && l.smem_bytes(acc) > budget) l.pixels -= 4;
+  while (l.pixels > 4 && l.stage_bytes(acc) > budget) l.pixels -= 4;
   // Few channels (HDRNet: 12): several thread groups split the pixels.
   // (Blocks end up with at least 128 threads: the gather needs whole warps.)
   while ((l.parts + 1) * l.channels <= kThreads) {
     GridGradLayout more = l;
     ++more.parts;
-    if (more.smem_bytes(acc) > budget) break;
+    if (more.stage_bytes(acc) > budget || more.reduce_bytes(acc) > budget) break;
     l = more;
   }
   return l;
@@ -892,6 +897,159 @@ struct GridGradWorkspace {
   }
 };
 
+// BILATERAL_SLICE_GRID_PREFETCH: 1 (default) = the grid gradient stages each round's
+// values with asynchronous copies while it sums the previous round (float and double);
+// 0 = it loads them when the round begins, as half and bfloat16 always do (converted on
+// the way). A tuning knob for bench.kernels.
+int grid_prefetch_mode() {
+  static const int mode = [] {
+    const char* v = std::getenv("BILATERAL_SLICE_GRID_PREFETCH");
+    return v && std::strtol(v, nullptr, 10) == 0 ? 0 : 1;
+  }();
+  return mode;
+}
+
+// One round of a grid-gradient block: pixels [base, base + min(P, n - base)) of the n
+// whose lower taps are cell (gy, gx) (row-major from pixel row ya), for the depth bins from
+// z_begin. `valid` is false past the block's last round.
+struct GridRound {
+  int64_t z_begin, gy, ya, n, base;
+  bool valid;
+};
+
+// A block's rounds in the order it sums them: depth passes, cell rows, P pixels at a time
+// (a row without pixels has none).
+template <typename A>
+struct GridRounds {
+  int64_t gy_begin, gy_end, GD, H, GH, width;
+  int zc, pixels;
+  __device__ __forceinline__ GridRound first() const {
+    GridRound r{0, gy_begin, 0, 0, 0, true};
+    enter_row(r);
+    settle(r);
+    return r;
+  }
+  __device__ __forceinline__ void next(GridRound& r) const {
+    r.base += pixels;
+    settle(r);
+  }
+  __device__ __forceinline__ void enter_row(GridRound& r) const {
+    r.ya = first_pixel_from_cell<A>(r.gy, H, GH);
+    r.n = (first_pixel_from_cell<A>(r.gy + 1, H, GH) - r.ya) * width;
+  }
+  // From a row's end (or a row without pixels) on to the next round that has pixels.
+  __device__ __forceinline__ void settle(GridRound& r) const {
+    while (r.valid && r.base >= r.n) {
+      r.base = 0;
+      if (++r.gy == gy_end) {
+        r.gy = gy_begin;
+        r.z_begin += zc;
+      }
+      r.valid = r.z_begin < GD;
+      if (r.valid) enter_row(r);
+    }
+  }
+};
+
+// A round's staging buffer in shared memory (GridGradLayout::stage_bytes).
+template <typename A>
+struct GridStage {
+  int64_t* pix;  // [P] pixel offsets in the image
+  A* wxy;        // [P][4 cells (sy, sx)]
+  A* wz;         // [P][padded_depth(ZC)], ZC used
+  A* gout;       // [stage_co][P + 1]
+  A* in;         // [stage_ci][P + 1]
+};
+template <typename A, int ZC>
+__device__ __forceinline__ GridStage<A> grid_stage(unsigned char* smem, const GridGradLayout& l, int buffer) {
+  const int P = l.pixels;
+  GridStage<A> st;
+  st.pix = reinterpret_cast<int64_t*>(smem + buffer * l.stage_bytes(sizeof(A)));
+  st.wxy = reinterpret_cast<A*>(st.pix + P);
+  st.wz = st.wxy + 4 * P;
+  st.gout = st.wz + padded_depth(ZC) * P;
+  st.in = st.gout + l.stage_co * (P + 1);
+  return st;
+}
+
+// The round's pixel offsets and tap weights onto the cells (gy..gy+1, gx..gx+1) x the ZC
+// depth bins from z_begin: one thread a pixel.
+template <typename T, typename A, int ZC>
+__device__ __forceinline__ void stage_weights(const SliceShape& s, const GridRound& r, int count, int64_t gx,
+                                              int64_t xa, int64_t width, const T* __restrict__ guide_b,
+                                              const GridStage<A>& st) {
+  constexpr int ZP = padded_depth(ZC);
+  for (int k = threadIdx.x; k < count; k += blockDim.x) {
+    const int64_t q = r.base + k, y = r.ya + q / width, x = xa + q % width;
+    const Taps<A> ty = spatial_taps<A>(y, s.H, s.GH), tx = spatial_taps<A>(x, s.W, s.GW);
+    const Taps<A> tz = depth_taps<A>(to_acc<A>(guide_b[y * s.W + x]), s.GD, s.llt);
+    // Cell (sy, sx) is (gy + sy, gx + sx); taps clamped onto one cell add up.
+    const A wy0 = ty.w0 + (ty.i1 == r.gy ? ty.w1 : A(0)), wy1 = ty.i1 == r.gy ? A(0) : ty.w1;
+    const A wx0 = tx.w0 + (tx.i1 == gx ? tx.w1 : A(0)), wx1 = tx.i1 == gx ? A(0) : tx.w1;
+    A* w = st.wxy + 4 * k;
+    w[0] = wy0 * wx0;
+    w[1] = wy0 * wx1;
+    w[2] = wy1 * wx0;
+    w[3] = wy1 * wx1;
+    A* wz = st.wz + ZP * k;
+#pragma unroll
+    for (int j = 0; j < ZP; ++j)
+      wz[j] = j < ZC ? (tz.i0 == r.z_begin + j ? tz.w0 : A(0)) + (tz.i1 == r.z_begin + j ? tz.w1 : A(0)) : A(0);
+    st.pix[k] = y * s.W + x;
+  }
+}
+
+// The gather of a round's values (after its pixel offsets are in): whole warp w stages the
+// channel rows w, w + nwarps, ... (output gradients, then inputs) and lane l the pixels
+// l, l + 32, ..., whose offsets it keeps in registers. ASYNC: asynchronous copies, landed
+// by the caller's __pipeline_wait_prior before its barrier; else loads and stores,
+// kStageBatch channels' loads in flight per lane.
+constexpr int kStageBatch = 4;
+template <bool ASYNC, typename T, typename A>
+__device__ __forceinline__ void stage_values(const GridStage<A>& st, int count, int stride, int n_co, int n_stage,
+                                             const T* __restrict__ gout_b, const T* __restrict__ in_b, int64_t HW) {
+  static_assert(!ASYNC || std::is_same_v<T, A>, "asynchronous copies cannot convert");
+  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, nwarps = blockDim.x / 32;
+  if (warp >= nwarps) return;  // a partial last warp
+  constexpr int kSlots = kMaxStagePixels / 32;
+  int64_t off[kSlots];
+#pragma unroll
+  for (int j = 0; j < kSlots; ++j) off[j] = lane + 32 * j < count ? st.pix[lane + 32 * j] : -1;
+  auto source = [&](int ch) { return ch < n_co ? gout_b + ch * HW : in_b + (ch - n_co) * HW; };
+  auto dest = [&](int ch) { return ch < n_co ? st.gout + ch * stride : st.in + (ch - n_co) * stride; };
+  if constexpr (ASYNC) {
+    for (int ch = warp; ch < n_stage; ch += nwarps) {
+      const T* src = source(ch);
+      A* dst = dest(ch);
+#pragma unroll
+      for (int j = 0; j < kSlots; ++j)
+        if (off[j] >= 0) __pipeline_memcpy_async(dst + lane + 32 * j, src + off[j], sizeof(T));
+    }
+  } else {
+    for (int ch0 = warp; ch0 < n_stage; ch0 += kStageBatch * nwarps) {
+      T v[kStageBatch][kSlots];
+#pragma unroll
+      for (int u = 0; u < kStageBatch; ++u) {
+        const int ch = ch0 + u * nwarps;
+        if (ch >= n_stage) continue;
+        const T* src = source(ch);
+#pragma unroll
+        for (int j = 0; j < kSlots; ++j)
+          if (off[j] >= 0) v[u][j] = src[off[j]];
+      }
+#pragma unroll
+      for (int u = 0; u < kStageBatch; ++u) {
+        const int ch = ch0 + u * nwarps;
+        if (ch >= n_stage) continue;
+        A* dst = dest(ch);
+#pragma unroll
+        for (int j = 0; j < kSlots; ++j)
+          if (off[j] >= 0) dst[lane + 32 * j] = to_acc<A>(v[u][j]);
+      }
+    }
+  }
+}
+
 // One block: cell column gx = blockIdx.x, the cell rows of segment blockIdx.y, and
 // blockIdx.z over (image, channel chunk). Row by row it takes the pixels whose lower taps
 // are (gy, gx); each thread sums its channel's contributions to the cells (gy..gy+1,
@@ -899,12 +1057,14 @@ struct GridGradWorkspace {
 // other contributions came from row gy-1's pixels, carried in registers): it is written
 // once, no read-modify-write and no atomics, into side 0 (cell gx) and side 1 (cell
 // gx+1) of the workspace; the carry past the segment's last row goes to its spill row.
-constexpr int kStageBatch = 4;
-
+// The pixels come in rounds of P staged in shared memory. ASYNC (see grid_prefetch_mode):
+// two staging buffers, round r + 1's values copied asynchronously while round r is summed;
+// else one buffer, loaded when its round begins. The sums' order is the same either way.
+//
 // MIN_BLOCKS: resident blocks per SM that the register allocation must allow (2: no
 // spills; 3: spilled registers for 50% more warps. With the warp-per-channel gather, 2
 // measured faster on the H100: 1.77 against 2.00 ms at llt-camera).
-template <typename T, typename A, int ZC, int MIN_BLOCKS>
+template <typename T, typename A, int ZC, int MIN_BLOCKS, bool ASYNC>
 __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
     backward_grid_kernel(const SliceShape s, const GridGradLayout l, const GridGradSplit sp,
                          const GridGradWorkspace ws, const T* __restrict__ guide,
@@ -918,14 +1078,9 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
   const ChunkChannels cc = chunk_channels(s, c_begin, n_ch);
 
   extern __shared__ __align__(16) unsigned char smem_raw[];
+  constexpr int kBuffers = ASYNC ? 2 : 1;
   const int P = l.pixels, stride = P + 1, CC = l.channels;
-  int64_t* s_pix = reinterpret_cast<int64_t*>(smem_raw);  // [P] pixel offsets
-  A* s_wxy = reinterpret_cast<A*>(s_pix + P);             // [P][4 cells]
-  constexpr int ZP = padded_depth(ZC);
-  A* s_wz = s_wxy + 4 * P;                                // [P][ZP depth bins, ZC used]
-  A* s_gout = s_wz + ZP * P;                              // [n_co][stride]
-  A* s_in = s_gout + l.stage_co * stride;                 // [n_ci][stride]
-  A* s_red = reinterpret_cast<A*>(smem_raw);              // [part][side][bin][CC], aliased
+  A* s_red = reinterpret_cast<A*>(smem_raw + kBuffers * l.stage_bytes(sizeof(A)));  // [part][side][bin][CC]
 
   const int part = threadIdx.x / CC, cl = threadIdx.x - part * CC;
   const bool active = cl < n_ch;
@@ -942,6 +1097,28 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
   const T* gout_b = grad_out + (b * s.Cout + cc.co_lo) * HW;
   const T* in_b = input + (b * s.Cin + cc.ci_lo) * HW;
   const int n_stage = static_cast<int>(cc.n_co + cc.n_ci), n_co = static_cast<int>(cc.n_co);
+
+  // Staging runs kBuffers - 1 rounds ahead of the sums: `ahead` is the next round to
+  // stage, into buffer `staged` % kBuffers (free: the round last in it is summed).
+  const GridRounds<A> rounds{gy_begin, gy_end, s.GD, s.H, s.GH, width, ZC, P};
+  GridRound ahead = rounds.first();
+  int staged = 0;
+  auto stage_next = [&]() {
+    const GridStage<A> st = grid_stage<A, ZC>(smem_raw, l, staged % kBuffers);
+    const int count = ahead.valid ? static_cast<int>(min(static_cast<int64_t>(P), ahead.n - ahead.base)) : 0;
+    stage_weights<T, A, ZC>(s, ahead, count, gx, xa, width, guide_b, st);
+    __syncthreads();  // the offsets in (and, ASYNC, the copies of the round before landed)
+    stage_values<ASYNC>(st, count, stride, n_co, n_stage, gout_b, in_b, HW);
+    if constexpr (ASYNC) {
+      __pipeline_commit();
+    } else {
+      __syncthreads();
+    }
+    if (ahead.valid) rounds.next(ahead);
+    ++staged;
+  };
+  if constexpr (ASYNC) stage_next();
+  int summed = 0;  // rounds summed so far
 
   for (int64_t z_begin = 0; z_begin < s.GD; z_begin += ZC) {
     // sums[row][side][bin]: row 0 is the current cell row gy, row 1 the next (gy + 1).
@@ -969,7 +1146,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
           }
         }
       } else {
-        __syncthreads();  // staging buffers free: reuse them for the parts' sums
+        __syncthreads();  // the previous flush's reads of s_red done
         if (active) {
 #pragma unroll
           for (int side = 0; side < 2; ++side)
@@ -1001,67 +1178,19 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
       const int64_t n = (yb - ya) * width;
       for (int64_t base = 0; base < n; base += P) {
         const int count = static_cast<int>(min(static_cast<int64_t>(P), n - base));
-        __syncthreads();  // the previous round (or reduction) fully consumed
-        for (int k = threadIdx.x; k < count; k += blockDim.x) {
-          const int64_t q = base + k, y = ya + q / width, x = xa + q % width;
-          const Taps<A> ty = spatial_taps<A>(y, s.H, s.GH), tx = spatial_taps<A>(x, s.W, s.GW);
-          const Taps<A> tz = depth_taps<A>(to_acc<A>(guide_b[y * s.W + x]), s.GD, s.llt);
-          // Cell (sy, sx) is (gy + sy, gx + sx); taps clamped onto one cell add up.
-          const A wy0 = ty.w0 + (ty.i1 == gy ? ty.w1 : A(0)), wy1 = ty.i1 == gy ? A(0) : ty.w1;
-          const A wx0 = tx.w0 + (tx.i1 == gx ? tx.w1 : A(0)), wx1 = tx.i1 == gx ? A(0) : tx.w1;
-          A* w = s_wxy + 4 * k;
-          w[0] = wy0 * wx0;
-          w[1] = wy0 * wx1;
-          w[2] = wy1 * wx0;
-          w[3] = wy1 * wx1;
-          A* wz = s_wz + ZP * k;
-#pragma unroll
-          for (int j = 0; j < ZP; ++j)
-            wz[j] = j < ZC ? (tz.i0 == z_begin + j ? tz.w0 : A(0)) + (tz.i1 == z_begin + j ? tz.w1 : A(0)) : A(0);
-          s_pix[k] = y * s.W + x;
-        }
-        __syncthreads();
-        // The gather: whole warp w stages the channel rows w, w + nwarps, ... and lane l the
-        // round's pixels l, l + 32, ..., whose offsets it keeps in registers; an element is
-        // then one load and one store, kStageBatch channels' loads in flight per lane.
-        const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, nwarps = blockDim.x / 32;
-        if (warp < nwarps) {
-          constexpr int kSlots = kMaxStagePixels / 32;
-          int64_t off[kSlots];
-#pragma unroll
-          for (int j = 0; j < kSlots; ++j) off[j] = lane + 32 * j < count ? s_pix[lane + 32 * j] : -1;
-          for (int ch0 = warp; ch0 < n_stage; ch0 += kStageBatch * nwarps) {
-            T v[kStageBatch][kSlots];
-#pragma unroll
-            for (int u = 0; u < kStageBatch; ++u) {
-              const int ch = ch0 + u * nwarps;
-              if (ch >= n_stage) continue;
-              const T* src = ch < n_co ? gout_b + ch * HW : in_b + (ch - n_co) * HW;
-#pragma unroll
-              for (int j = 0; j < kSlots; ++j)
-                if (off[j] >= 0) v[u][j] = src[off[j]];
-            }
-#pragma unroll
-            for (int u = 0; u < kStageBatch; ++u) {
-              const int ch = ch0 + u * nwarps;
-              if (ch >= n_stage) continue;
-              A* dst = ch < n_co ? s_gout + ch * stride : s_in + (ch - n_co) * stride;
-#pragma unroll
-              for (int j = 0; j < kSlots; ++j)
-                if (off[j] >= 0) dst[lane + 32 * j] = to_acc<A>(v[u][j]);
-            }
-          }
-        }
-        __syncthreads();
+        if constexpr (ASYNC) __pipeline_wait_prior(0);  // this round's copies (this thread's)
+        stage_next();  // ASYNC: the next round; else this one
+        const GridStage<A> st = grid_stage<A, ZC>(smem_raw, l, summed % kBuffers);
         if (active) {
-          const A* gorow = s_gout + row_out * stride;
-          const A* inrow = s_in + row_in * stride;
+          const A* gorow = st.gout + row_out * stride;
+          const A* inrow = st.in + row_in * stride;
+          constexpr int ZP = padded_depth(ZC);
 #pragma unroll 4
           for (int k = part; k < count; k += l.parts) {
             const A d = gorow[k] * (is_input ? inrow[k] : A(1));
             A w4[4], wz[ZP];
-            load_run<4, true>(s_wxy + 4 * k, w4);  // broadcast: one pixel for the whole part
-            load_run<ZP, true>(s_wz + ZP * k, wz);
+            load_run<4, true>(st.wxy + 4 * k, w4);  // broadcast: one pixel for the whole part
+            load_run<ZP, true>(st.wz + ZP * k, wz);
 #pragma unroll
             for (int cell = 0; cell < 4; ++cell) w4[cell] *= d;
 #pragma unroll
@@ -1070,6 +1199,8 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
               for (int j = 0; j < ZC; ++j) sums[cell / 2][cell % 2][j] += w4[cell] * wz[j];
           }
         }
+        ++summed;
+        __syncthreads();  // the round's buffer free for the round after next
       }
       flush([&](int side, int j) -> int64_t {
         const int64_t z = z_begin + j;
@@ -1149,10 +1280,17 @@ template <typename T, typename A, int ZC>
 cudaError_t launch_backward_grid(const SliceShape& s, const GridGradLayout& l, const GridGradSplit& sp,
                                  const T* guide, const T* input, const T* grad_out, A* work,
                                  T* grad_grid, cudaStream_t stream) {
-  auto kernel = grid_blocks_per_sm() == 2 ? backward_grid_kernel<T, A, ZC, 2> : backward_grid_kernel<T, A, ZC, 3>;
-  const size_t smem = l.smem_bytes(sizeof(A));
+  auto kernel = grid_blocks_per_sm() == 2 ? backward_grid_kernel<T, A, ZC, 2, false>
+                                          : backward_grid_kernel<T, A, ZC, 3, false>;
+  bool async = false;
+  if constexpr (std::is_same_v<T, A>) {
+    if ((async = grid_prefetch_mode() == 1))
+      kernel = grid_blocks_per_sm() == 2 ? backward_grid_kernel<T, A, ZC, 2, true>
+                                         : backward_grid_kernel<T, A, ZC, 3, true>;
+  }
+  const size_t smem = l.smem_bytes(sizeof(A), async ? 2 : 1);
   cudaError_t e;
-  if (smem > 48 * 1024) {  // only for extreme channel counts
+  if (smem > 48 * 1024) {  // two staging buffers, or extreme channel counts
     e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(smem));
     if (e != cudaSuccess) return e;
   }
