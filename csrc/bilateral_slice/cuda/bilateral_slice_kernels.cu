@@ -800,6 +800,13 @@ __global__ void __launch_bounds__(kThreads)
 
 // A pixel's ZC depth weights in shared memory, padded to whole 16-byte loads.
 BS_HOST_DEVICE constexpr int padded_depth(int zc) { return (zc + 3) / 4 * 4; }
+// How a round stores a pixel's tap weights. At up to 3 depth bins a pass: the 4 x ZC
+// products of its xy and depth weights, one multiply-add a cell, bin and channel (LLT's
+// backward 3-11% faster on the H100). At more: the 4 xy weights and the padded ZC depth
+// weights apart, 4 multiplies more a channel but 3 shared loads a pixel instead of 8
+// (HDRNet's backward took twice as long with the products: bench/results H100 NOTES).
+BS_HOST_DEVICE constexpr bool weight_products(int zc) { return zc <= 3; }
+BS_HOST_DEVICE constexpr int staged_weights(int zc) { return weight_products(zc) ? 4 * zc : 4 + padded_depth(zc); }
 
 // Most pixels a round of the grid gradient stages: whole warps of them (see the gather).
 constexpr int kMaxStagePixels = 128;
@@ -811,11 +818,11 @@ constexpr int kMaxStagePixels = 128;
 struct GridGradLayout {
   int channels, parts, pixels, zc, stage_co, stage_ci;
   int threads() const { return channels * parts; }
-  // One round's staging buffer (pixel offsets, xy and depth weights, the channel rows),
-  // a whole number of 16-byte units so that the next buffer is aligned too.
+  // One round's staging buffer (pixel offsets, tap weights, the channel rows), a whole
+  // number of 16-byte units so that the next buffer is aligned too.
   BS_HOST_DEVICE size_t stage_bytes(size_t acc) const {
     const size_t bytes = size_t(pixels) * sizeof(int64_t) +
-                         (size_t(pixels) * (4 + padded_depth(zc)) + size_t(stage_co + stage_ci) * (pixels + 1)) * acc;
+                         (size_t(pixels) * staged_weights(zc) + size_t(stage_co + stage_ci) * (pixels + 1)) * acc;
     return (bytes + 15) / 16 * 16;
   }
   BS_HOST_DEVICE size_t reduce_bytes(size_t acc) const { return parts > 1 ? size_t(parts) * 2 * zc * channels * acc : 0; }
@@ -955,8 +962,7 @@ struct GridRounds {
 template <typename A>
 struct GridStage {
   int64_t* pix;  // [P] pixel offsets in the image
-  A* wxy;        // [P][4 cells (sy, sx)]
-  A* wz;         // [P][padded_depth(ZC)], ZC used
+  A* w;          // [P][staged_weights(ZC)]: cells (sy, sx) x depth bins, or cells then bins
   A* gout;       // [stage_co][P + 1]
   A* in;         // [stage_ci][P + 1]
 };
@@ -965,9 +971,8 @@ __device__ __forceinline__ GridStage<A> grid_stage(unsigned char* smem, const Gr
   const int P = l.pixels;
   GridStage<A> st;
   st.pix = reinterpret_cast<int64_t*>(smem + buffer * l.stage_bytes(sizeof(A)));
-  st.wxy = reinterpret_cast<A*>(st.pix + P);
-  st.wz = st.wxy + 4 * P;
-  st.gout = st.wz + padded_depth(ZC) * P;
+  st.w = reinterpret_cast<A*>(st.pix + P);
+  st.gout = st.w + staged_weights(ZC) * P;
   st.in = st.gout + l.stage_co * (P + 1);
   return st;
 }
@@ -986,15 +991,25 @@ __device__ __forceinline__ void stage_weights(const SliceShape& s, const GridRou
     // Cell (sy, sx) is (gy + sy, gx + sx); taps clamped onto one cell add up.
     const A wy0 = ty.w0 + (ty.i1 == r.gy ? ty.w1 : A(0)), wy1 = ty.i1 == r.gy ? A(0) : ty.w1;
     const A wx0 = tx.w0 + (tx.i1 == gx ? tx.w1 : A(0)), wx1 = tx.i1 == gx ? A(0) : tx.w1;
-    A* w = st.wxy + 4 * k;
-    w[0] = wy0 * wx0;
-    w[1] = wy0 * wx1;
-    w[2] = wy1 * wx0;
-    w[3] = wy1 * wx1;
-    A* wz = st.wz + ZP * k;
+    const A wxy[4] = {wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1};
+    A wz[ZP];
 #pragma unroll
     for (int j = 0; j < ZP; ++j)
       wz[j] = j < ZC ? (tz.i0 == r.z_begin + j ? tz.w0 : A(0)) + (tz.i1 == r.z_begin + j ? tz.w1 : A(0)) : A(0);
+    A* w = st.w + staged_weights(ZC) * k;
+#pragma unroll
+    for (int cell = 0; cell < 4; ++cell) {
+      if constexpr (weight_products(ZC)) {
+#pragma unroll
+        for (int j = 0; j < ZC; ++j) w[cell * ZC + j] = wxy[cell] * wz[j];
+      } else {
+        w[cell] = wxy[cell];
+      }
+    }
+    if constexpr (!weight_products(ZC)) {
+#pragma unroll
+      for (int j = 0; j < ZP; ++j) w[4 + j] = wz[j];
+    }
     st.pix[k] = y * s.W + x;
   }
 }
@@ -1184,19 +1199,29 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
         if (active) {
           const A* gorow = st.gout + row_out * stride;
           const A* inrow = st.in + row_in * stride;
-          constexpr int ZP = padded_depth(ZC);
+          constexpr int ZP = padded_depth(ZC), SW = staged_weights(ZC);
 #pragma unroll 4
           for (int k = part; k < count; k += l.parts) {
             const A d = gorow[k] * (is_input ? inrow[k] : A(1));
-            A w4[4], wz[ZP];
-            load_run<4, true>(st.wxy + 4 * k, w4);  // broadcast: one pixel for the whole part
-            load_run<ZP, true>(st.wz + ZP * k, wz);
+            // Broadcast loads: one pixel for the whole part.
+            if constexpr (weight_products(ZC)) {
+              A w[SW];
+              load_run<SW, true>(st.w + SW * k, w);
 #pragma unroll
-            for (int cell = 0; cell < 4; ++cell) w4[cell] *= d;
+              for (int cell = 0; cell < 4; ++cell)
 #pragma unroll
-            for (int cell = 0; cell < 4; ++cell)
+                for (int j = 0; j < ZC; ++j) sums[cell / 2][cell % 2][j] += d * w[cell * ZC + j];
+            } else {
+              A w4[4], wz[ZP];
+              load_run<4, true>(st.w + SW * k, w4);
+              load_run<ZP, true>(st.w + SW * k + 4, wz);
 #pragma unroll
-              for (int j = 0; j < ZC; ++j) sums[cell / 2][cell % 2][j] += w4[cell] * wz[j];
+              for (int cell = 0; cell < 4; ++cell) w4[cell] *= d;
+#pragma unroll
+              for (int cell = 0; cell < 4; ++cell)
+#pragma unroll
+                for (int j = 0; j < ZC; ++j) sums[cell / 2][cell % 2][j] += w4[cell] * wz[j];
+            }
           }
         }
         ++summed;
