@@ -997,16 +997,14 @@ __device__ __forceinline__ void stage_weights(const SliceShape& s, const GridRou
     for (int j = 0; j < ZP; ++j)
       wz[j] = j < ZC ? (tz.i0 == r.z_begin + j ? tz.w0 : A(0)) + (tz.i1 == r.z_begin + j ? tz.w1 : A(0)) : A(0);
     A* w = st.w + staged_weights(ZC) * k;
+    if constexpr (weight_products(ZC)) {
 #pragma unroll
-    for (int cell = 0; cell < 4; ++cell) {
-      if constexpr (weight_products(ZC)) {
+      for (int cell = 0; cell < 4; ++cell)
 #pragma unroll
         for (int j = 0; j < ZC; ++j) w[cell * ZC + j] = wxy[cell] * wz[j];
-      } else {
-        w[cell] = wxy[cell];
-      }
-    }
-    if constexpr (!weight_products(ZC)) {
+    } else {
+#pragma unroll
+      for (int cell = 0; cell < 4; ++cell) w[cell] = wxy[cell];
 #pragma unroll
       for (int j = 0; j < ZP; ++j) w[4 + j] = wz[j];
     }
