@@ -47,6 +47,11 @@ struct SimCopy {
 inline thread_local std::vector<SimCopy> sim_copies_open;
 inline thread_local std::vector<std::vector<SimCopy>> sim_copies_committed;
 inline void __pipeline_memcpy_async(void* dst, const void* src, size_t bytes, size_t = 0) {
+  // (the GPU faults on a copy not aligned to its size)
+  if ((reinterpret_cast<uintptr_t>(dst) | reinterpret_cast<uintptr_t>(src)) % bytes != 0) {
+    std::fprintf(stderr, "__pipeline_memcpy_async: %zu-byte copy from %p to %p not aligned\n", bytes, src, dst);
+    std::abort();
+  }
   sim_copies_open.push_back({dst, src, bytes});
 }
 inline void __pipeline_commit() {

@@ -16,14 +16,16 @@
 // Grid gradient: a block sweeps the cell rows of one segment of one cell column gx and
 // takes, row by row, the pixels whose lower taps are (gy, gx), so each pixel is visited
 // once; each thread owns one grid channel and sums, in registers and in pixel order, its
-// contributions to the 2x2 cells (gy..gy+1, gx..gx+1) times the depth bins. A row is
+// contributions to the 2x2 cells (gy..gy+1, gx..gx+1) times the depth bins, a pixel row
+// at a time (the row's pixels share their y weights, applied once at its end). A row is
 // complete once the next row's pixels are in (the sums for gy + 1 are carried in
 // registers), and is written once into a workspace of two sides per cell (what the
 // cell's own column and its left neighbour add); a small kernel sums the sides and the
 // segment boundaries' carried rows in a fixed order while transposing into grad_grid's
 // layout. No atomics, no read-modify-write: the same bits every run. Each round stages
 // the pixels' output gradients and inputs in shared memory, a warp per channel row (in
-// float and double by asynchronous copies, one round ahead of the sums).
+// float and double by asynchronous copies, one round ahead of the sums; 16 bytes a copy
+// where the cell's pixel rows are aligned runs, as with LLT's 8-pixel cells).
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
 #include <cuda_pipeline.h>
@@ -800,13 +802,20 @@ __global__ void __launch_bounds__(kThreads)
 
 // A pixel's ZC depth weights in shared memory, padded to whole 16-byte loads.
 BS_HOST_DEVICE constexpr int padded_depth(int zc) { return (zc + 3) / 4 * 4; }
-// How a round stores a pixel's tap weights. At up to 3 depth bins a pass: the 4 x ZC
-// products of its xy and depth weights, one multiply-add a cell, bin and channel (LLT's
-// backward 3-11% faster on the H100). At more: the 4 xy weights and the padded ZC depth
-// weights apart, 4 multiplies more a channel but 3 shared loads a pixel instead of 8
-// (HDRNet's backward took twice as long with the products: bench/results H100 NOTES).
+// How a round stores a pixel's tap weights. The sums over a pixel row are separable: its
+// pixels share their y weights, so a row sums d * (x weight x depth weight) into 2 x ZC
+// partial sums and multiplies them onto the 2 cell rows once, at the row's end. At up to
+// 3 depth bins a pass a pixel carries the 2 x ZC products of its x and depth weights (one
+// multiply-add a cell column, bin and channel), then its 2 y weights. At more: its 2 x
+// weights, its 2 y weights, then its padded ZC depth weights (2 multiplies more a pixel
+// and channel, but 1 + ZP / 4 16-byte loads a pixel instead of ZC / 2: HDRNet's few
+// channels leave the loads little to hide behind).
 BS_HOST_DEVICE constexpr bool weight_products(int zc) { return zc <= 3; }
-BS_HOST_DEVICE constexpr int staged_weights(int zc) { return weight_products(zc) ? 4 * zc : 4 + padded_depth(zc); }
+BS_HOST_DEVICE constexpr int summed_weights(int zc) { return weight_products(zc) ? (2 * zc + 3) / 4 * 4 : 4; }
+BS_HOST_DEVICE constexpr int y_weights_at(int zc) { return weight_products(zc) ? 2 * zc : 2; }
+BS_HOST_DEVICE constexpr int staged_weights(int zc) {
+  return weight_products(zc) ? (2 * zc + 2 + 3) / 4 * 4 : 4 + padded_depth(zc);
+}
 
 // Most pixels a round of the grid gradient stages: whole warps of them (see the gather).
 constexpr int kMaxStagePixels = 128;
@@ -818,16 +827,20 @@ constexpr int kMaxStagePixels = 128;
 struct GridGradLayout {
   int channels, parts, pixels, zc, stage_co, stage_ci;
   int threads() const { return channels * parts; }
-  // One round's staging buffer (pixel offsets, tap weights, the channel rows), a whole
-  // number of 16-byte units so that the next buffer is aligned too.
+  // A staged channel row's length: 16-byte aligned rows for the gather's 16-byte copies
+  // (a row 4 floats longer than a multiple of 32 puts 8 rows of one column in 8 banks).
+  BS_HOST_DEVICE int row_stride() const { return pixels + 4; }
+  // One round's staging buffer (pixel offsets, tap weights, the channel rows and a row of
+  // ones, the offset channels' "input"), a whole number of 16-byte units so that the
+  // next buffer is aligned too.
   BS_HOST_DEVICE size_t stage_bytes(size_t acc) const {
     const size_t bytes = size_t(pixels) * sizeof(int64_t) +
-                         (size_t(pixels) * staged_weights(zc) + size_t(stage_co + stage_ci) * (pixels + 1)) * acc;
+                         (size_t(pixels) * staged_weights(zc) + size_t(stage_co + stage_ci + 1) * row_stride()) * acc;
     return (bytes + 15) / 16 * 16;
   }
   BS_HOST_DEVICE size_t reduce_bytes(size_t acc) const { return parts > 1 ? size_t(parts) * 2 * zc * channels * acc : 0; }
   // `buffers` staging buffers, then the parts' reduction space.
-  size_t smem_bytes(size_t acc, int buffers) const { return buffers * stage_bytes(acc) + reduce_bytes(acc); }
+  BS_HOST_DEVICE size_t smem_bytes(size_t acc, int buffers) const { return buffers * stage_bytes(acc) + reduce_bytes(acc); }
 };
 
 // Output channels [co_lo, co_lo + n_co) and input channels [ci_lo, ci_lo + n_ci) that the
@@ -843,10 +856,27 @@ BS_HOST_DEVICE ChunkChannels chunk_channels(const SliceShape& s, int64_t c_begin
 
 int depth_chunk(int64_t GD) { return GD <= 1 ? 1 : GD <= 2 ? 2 : GD <= 3 ? 3 : GD <= 4 ? 4 : 8; }
 
-GridGradLayout grid_grad_layout(const SliceShape& s, size_t acc) {
-  const size_t budget = 48 * 1024;  // per staging buffer, and for the parts' reduction
+// The most pixels whose lower tap on one axis is a single cell.
+template <typename A>
+int64_t widest_cell(int64_t size, int64_t cells) {
+  int64_t widest = 0;
+  for (int64_t c = 0, first = 0; c < cells; ++c) {
+    const int64_t next = first_pixel_from_cell<A>(c + 1, size, cells);
+    widest = std::max(widest, next - first);
+    first = next;
+  }
+  return widest;
+}
+
+template <typename A>
+GridGradLayout grid_grad_layout(const SliceShape& s) {
+  const size_t acc = sizeof(A), budget = 48 * 1024;  // per staging buffer, and for the parts' reduction
   const int64_t chunks = (s.Cg + kThreads - 1) / kThreads;
-  GridGradLayout l{static_cast<int>((s.Cg + chunks - 1) / chunks), 1, kMaxStagePixels, depth_chunk(s.GD), 0, 0};
+  // A round holds pixels of one cell row: a buffer for more than the largest cell row has
+  // (in whole warps) would go unused (LLT's 8x8-pixel cells: 64).
+  const int64_t cell_row = widest_cell<A>(s.H, s.GH) * widest_cell<A>(s.W, s.GW);
+  const int pixels = static_cast<int>(std::min<int64_t>(kMaxStagePixels, std::max<int64_t>(32, (cell_row + 31) / 32 * 32)));
+  GridGradLayout l{static_cast<int>((s.Cg + chunks - 1) / chunks), 1, pixels, depth_chunk(s.GD), 0, 0};
   for (int64_t c = 0; c < s.Cg; c += l.channels) {
     const ChunkChannels cc = chunk_channels(s, c, std::min<int64_t>(l.channels, s.Cg - c));
     l.stage_co = std::max(l.stage_co, static_cast<int>(cc.n_co));
@@ -871,15 +901,27 @@ struct GridGradSplit {
 };
 
 // Segments enough for about kGridGradBlocks blocks in all (fewer, longer segments carry
-// more of the sums in registers; more give the GPU enough blocks to fill it).
-constexpr int64_t kGridGradBlocks = 1024;
+// more of the sums in registers; more give the GPU enough blocks to fill it), of at most
+// kMaxSegmentRows cell rows (a block keeps its rows' first pixel rows in shared memory).
+constexpr int64_t kGridGradBlocks = 1024, kMaxSegmentRows = 256;
 
 GridGradSplit grid_grad_split(const SliceShape& s, const GridGradLayout& l) {
   const int64_t chunks = (s.Cg + l.channels - 1) / l.channels;
   const int64_t columns = std::max<int64_t>(1, s.GW * s.B * chunks);
-  const int64_t wanted = std::min<int64_t>(s.GH, (kGridGradBlocks + columns - 1) / columns);
+  const int64_t wanted = std::max(std::min<int64_t>(s.GH, (kGridGradBlocks + columns - 1) / columns),
+                                  (s.GH + kMaxSegmentRows - 1) / kMaxSegmentRows);
   const int64_t rows = (s.GH + wanted - 1) / wanted;
   return {rows, (s.GH + rows - 1) / rows};
+}
+
+// A grid-gradient block's shared memory: its staging buffers and the parts' reduction
+// (GridGradLayout::smem_bytes), then the first pixel row of each of its segment's cell
+// rows and of the row after them (int64, at a 16-byte boundary).
+BS_HOST_DEVICE size_t row_table_offset(const GridGradLayout& l, size_t acc, int buffers) {
+  return (l.smem_bytes(acc, buffers) + 15) / 16 * 16;
+}
+size_t grid_grad_smem(const GridGradLayout& l, const GridGradSplit& sp, size_t acc, int buffers) {
+  return row_table_offset(l, acc, buffers) + size_t(sp.rows_per_seg + 1) * sizeof(int64_t);
 }
 
 // Workspace layout (accumulator type, channel-last like the sums): the two x sides of
@@ -924,11 +966,12 @@ struct GridRound {
   bool valid;
 };
 
-// A block's rounds in the order it sums them: depth passes, cell rows, P pixels at a time
-// (a row without pixels has none).
-template <typename A>
+// A block's rounds in the order it sums them: depth passes, cell rows, `pixels` pixels at
+// a time (a row without pixels has none). row_start[gy - gy_begin]: cell row gy's first
+// pixel row.
 struct GridRounds {
-  int64_t gy_begin, gy_end, GD, H, GH, width;
+  int64_t gy_begin, gy_end, GD, width;
+  const int64_t* row_start;
   int zc, pixels;
   __device__ __forceinline__ GridRound first() const {
     GridRound r{0, gy_begin, 0, 0, 0, true};
@@ -941,8 +984,8 @@ struct GridRounds {
     settle(r);
   }
   __device__ __forceinline__ void enter_row(GridRound& r) const {
-    r.ya = first_pixel_from_cell<A>(r.gy, H, GH);
-    r.n = (first_pixel_from_cell<A>(r.gy + 1, H, GH) - r.ya) * width;
+    r.ya = row_start[r.gy - gy_begin];
+    r.n = (row_start[r.gy - gy_begin + 1] - r.ya) * width;
   }
   // From a row's end (or a row without pixels) on to the next round that has pixels.
   __device__ __forceinline__ void settle(GridRound& r) const {
@@ -962,9 +1005,9 @@ struct GridRounds {
 template <typename A>
 struct GridStage {
   int64_t* pix;  // [P] pixel offsets in the image
-  A* w;          // [P][staged_weights(ZC)]: cells (sy, sx) x depth bins, or cells then bins
-  A* gout;       // [stage_co][P + 1]
-  A* in;         // [stage_ci][P + 1]
+  A* w;          // [P][staged_weights(ZC)]: see staged_weights
+  A* gout;       // [stage_co][row_stride]
+  A* in;         // [stage_ci + 1][row_stride]: the input rows, then ones
 };
 template <typename A, int ZC>
 __device__ __forceinline__ GridStage<A> grid_stage(unsigned char* smem, const GridGradLayout& l, int buffer) {
@@ -973,8 +1016,21 @@ __device__ __forceinline__ GridStage<A> grid_stage(unsigned char* smem, const Gr
   st.pix = reinterpret_cast<int64_t*>(smem + buffer * l.stage_bytes(sizeof(A)));
   st.w = reinterpret_cast<A*>(st.pix + P);
   st.gout = st.w + staged_weights(ZC) * P;
-  st.in = st.gout + l.stage_co * (P + 1);
+  st.in = st.gout + l.stage_co * l.row_stride();
   return st;
+}
+
+// n / d and n % d (n >= 0, d > 0), in 32 bits where both fit: a 64-bit division is a
+// subroutine call of many instructions.
+__device__ __forceinline__ void div_mod(int64_t n, int64_t d, int64_t& quotient, int64_t& remainder) {
+  if (((n | d) >> 31) == 0) {
+    const uint32_t q = static_cast<uint32_t>(n) / static_cast<uint32_t>(d);
+    quotient = q;
+    remainder = n - int64_t(q) * d;
+  } else {
+    quotient = n / d;
+    remainder = n - quotient * d;
+  }
 }
 
 // The round's pixel offsets and tap weights onto the cells (gy..gy+1, gx..gx+1) x the ZC
@@ -985,13 +1041,14 @@ __device__ __forceinline__ void stage_weights(const SliceShape& s, const GridRou
                                               const GridStage<A>& st) {
   constexpr int ZP = padded_depth(ZC);
   for (int k = threadIdx.x; k < count; k += blockDim.x) {
-    const int64_t q = r.base + k, y = r.ya + q / width, x = xa + q % width;
+    int64_t row, col;
+    div_mod(r.base + k, width, row, col);
+    const int64_t y = r.ya + row, x = xa + col;
     const Taps<A> ty = spatial_taps<A>(y, s.H, s.GH), tx = spatial_taps<A>(x, s.W, s.GW);
     const Taps<A> tz = depth_taps<A>(to_acc<A>(guide_b[y * s.W + x]), s.GD, s.llt);
     // Cell (sy, sx) is (gy + sy, gx + sx); taps clamped onto one cell add up.
     const A wy0 = ty.w0 + (ty.i1 == r.gy ? ty.w1 : A(0)), wy1 = ty.i1 == r.gy ? A(0) : ty.w1;
     const A wx0 = tx.w0 + (tx.i1 == gx ? tx.w1 : A(0)), wx1 = tx.i1 == gx ? A(0) : tx.w1;
-    const A wxy[4] = {wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1};
     A wz[ZP];
 #pragma unroll
     for (int j = 0; j < ZP; ++j)
@@ -999,15 +1056,18 @@ __device__ __forceinline__ void stage_weights(const SliceShape& s, const GridRou
     A* w = st.w + staged_weights(ZC) * k;
     if constexpr (weight_products(ZC)) {
 #pragma unroll
-      for (int cell = 0; cell < 4; ++cell)
-#pragma unroll
-        for (int j = 0; j < ZC; ++j) w[cell * ZC + j] = wxy[cell] * wz[j];
+      for (int j = 0; j < ZC; ++j) {
+        w[j] = wx0 * wz[j];
+        w[ZC + j] = wx1 * wz[j];
+      }
     } else {
-#pragma unroll
-      for (int cell = 0; cell < 4; ++cell) w[cell] = wxy[cell];
+      w[0] = wx0;
+      w[1] = wx1;
 #pragma unroll
       for (int j = 0; j < ZP; ++j) w[4 + j] = wz[j];
     }
+    w[y_weights_at(ZC)] = wy0;
+    w[y_weights_at(ZC) + 1] = wy1;
     st.pix[k] = y * s.W + x;
   }
 }
@@ -1016,29 +1076,57 @@ __device__ __forceinline__ void stage_weights(const SliceShape& s, const GridRou
 // channel rows w, w + nwarps, ... (output gradients, then inputs) and lane l the pixels
 // l, l + 32, ..., whose offsets it keeps in registers. ASYNC: asynchronous copies, landed
 // by the caller's __pipeline_wait_prior before its barrier; else loads and stores,
-// kStageBatch channels' loads in flight per lane.
+// kStageBatch channels' loads in flight per lane. VECTOR (asynchronous copies only; see
+// vector_gather): 16-byte copies of kVectorPixels<T> pixels each, half a warp a channel
+// row, so a warp stages two rows at a time.
 constexpr int kStageBatch = 4;
+template <typename T>
+constexpr int kVectorPixels = 16 / sizeof(T);
+
+// Asynchronous copies of BYTES each from `rows` channel rows of src (HW apart) into dst
+// (`stride` apart): this thread's rows are first, first + step, ...; in each, element
+// off[j] (none where -1) to element d0 + j * dstep.
+template <int BYTES, int SLOTS, typename T>
+__device__ __forceinline__ void copy_rows(const T* __restrict__ src, T* dst, int rows, int first, int step,
+                                          int64_t HW, int stride, const int64_t (&off)[SLOTS], int d0, int dstep) {
+  src += first * HW;
+  dst += first * stride + d0;
+  for (int r = first; r < rows; r += step, src += step * HW, dst += step * stride) {
+#pragma unroll
+    for (int j = 0; j < SLOTS; ++j)
+      if (off[j] >= 0) __pipeline_memcpy_async(dst + j * dstep, src + off[j], BYTES);
+  }
+}
+
 template <bool ASYNC, typename T, typename A>
 __device__ __forceinline__ void stage_values(const GridStage<A>& st, int count, int stride, int n_co, int n_stage,
-                                             const T* __restrict__ gout_b, const T* __restrict__ in_b, int64_t HW) {
+                                             const T* __restrict__ gout_b, const T* __restrict__ in_b, int64_t HW,
+                                             bool vector) {
   static_assert(!ASYNC || std::is_same_v<T, A>, "asynchronous copies cannot convert");
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, nwarps = blockDim.x / 32;
   if (warp >= nwarps) return;  // a partial last warp
+  if constexpr (ASYNC) {
+    if (vector) {
+      constexpr int VP = kVectorPixels<T>, kSlots = kMaxStagePixels / (16 * VP);
+      const int h = lane % 16;
+      int64_t off[kSlots];  // of the first pixel of the lane's runs h, h + 16, ...
+#pragma unroll
+      for (int j = 0; j < kSlots; ++j) off[j] = VP * (h + 16 * j) < count ? st.pix[VP * (h + 16 * j)] : -1;
+      copy_rows<16>(gout_b, st.gout, n_co, 2 * warp + lane / 16, 2 * nwarps, HW, stride, off, VP * h, 16 * VP);
+      copy_rows<16>(in_b, st.in, n_stage - n_co, 2 * warp + lane / 16, 2 * nwarps, HW, stride, off, VP * h, 16 * VP);
+      return;
+    }
+  }
   constexpr int kSlots = kMaxStagePixels / 32;
   int64_t off[kSlots];
 #pragma unroll
   for (int j = 0; j < kSlots; ++j) off[j] = lane + 32 * j < count ? st.pix[lane + 32 * j] : -1;
-  auto source = [&](int ch) { return ch < n_co ? gout_b + ch * HW : in_b + (ch - n_co) * HW; };
-  auto dest = [&](int ch) { return ch < n_co ? st.gout + ch * stride : st.in + (ch - n_co) * stride; };
   if constexpr (ASYNC) {
-    for (int ch = warp; ch < n_stage; ch += nwarps) {
-      const T* src = source(ch);
-      A* dst = dest(ch);
-#pragma unroll
-      for (int j = 0; j < kSlots; ++j)
-        if (off[j] >= 0) __pipeline_memcpy_async(dst + lane + 32 * j, src + off[j], sizeof(T));
-    }
+    copy_rows<sizeof(T)>(gout_b, st.gout, n_co, warp, nwarps, HW, stride, off, lane, 32);
+    copy_rows<sizeof(T)>(in_b, st.in, n_stage - n_co, warp, nwarps, HW, stride, off, lane, 32);
   } else {
+    auto source = [&](int ch) { return ch < n_co ? gout_b + ch * HW : in_b + (ch - n_co) * HW; };
+    auto dest = [&](int ch) { return ch < n_co ? st.gout + ch * stride : st.in + (ch - n_co) * stride; };
     for (int ch0 = warp; ch0 < n_stage; ch0 += kStageBatch * nwarps) {
       T v[kStageBatch][kSlots];
 #pragma unroll
@@ -1066,11 +1154,13 @@ __device__ __forceinline__ void stage_values(const GridStage<A>& st, int count, 
 // One block: cell column gx = blockIdx.x, the cell rows of segment blockIdx.y, and
 // blockIdx.z over (image, channel chunk). Row by row it takes the pixels whose lower taps
 // are (gy, gx); each thread sums its channel's contributions to the cells (gy..gy+1,
-// gx..gx+1) x ZC depth bins in registers, in pixel order. Row gy is then complete (its
-// other contributions came from row gy-1's pixels, carried in registers): it is written
-// once, no read-modify-write and no atomics, into side 0 (cell gx) and side 1 (cell
-// gx+1) of the workspace; the carry past the segment's last row goes to its spill row.
-// The pixels come in rounds of P staged in shared memory. ASYNC (see grid_prefetch_mode):
+// gx..gx+1) x ZC depth bins in registers, in pixel order (a pixel row's products with the
+// x and depth weights, times the row's y weights at its end). Row gy is then complete
+// (its other contributions came from row gy-1's pixels, carried in registers): it is
+// written once, no read-modify-write and no atomics, into side 0 (cell gx) and side 1
+// (cell gx+1) of the workspace; the carry past the segment's last row goes to its spill
+// row. The pixels come in rounds of up to P staged in shared memory (whole pixel rows
+// where they fit). ASYNC (see grid_prefetch_mode):
 // two staging buffers, round r + 1's values copied asynchronously while round r is summed;
 // else one buffer, loaded when its round begins. The sums' order is the same either way.
 //
@@ -1092,7 +1182,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
 
   extern __shared__ __align__(16) unsigned char smem_raw[];
   constexpr int kBuffers = ASYNC ? 2 : 1;
-  const int P = l.pixels, stride = P + 1, CC = l.channels;
+  const int stride = l.row_stride(), CC = l.channels;
   A* s_red = reinterpret_cast<A*>(smem_raw + kBuffers * l.stage_bytes(sizeof(A)));  // [part][side][bin][CC]
 
   const int part = threadIdx.x / CC, cl = threadIdx.x - part * CC;
@@ -1101,19 +1191,31 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
   const int64_t co = c / s.K, i = c - co * s.K;
   const bool is_input = i < s.kin;
   const int row_out = static_cast<int>(co - cc.co_lo);
-  const int row_in = static_cast<int>((co / s.kout) * s.kin + (is_input ? i : 0) - cc.ci_lo);
+  const int row_in = is_input ? static_cast<int>((co / s.kout) * s.kin + i - cc.ci_lo) : l.stage_ci;  // ones
 
   const int64_t xa = first_pixel_from_cell<A>(gx, s.W, s.GW), xb = first_pixel_from_cell<A>(gx + 1, s.W, s.GW);
   const int64_t width = xb - xa;
+  // Pixels a round: whole pixel rows of the cell where one fits in the staging buffer (the
+  // row sums then end with the rounds), else the buffer's size.
+  const int P = width > 0 && width <= l.pixels ? l.pixels / static_cast<int>(width) * static_cast<int>(width) : l.pixels;
   const int64_t HW = s.H * s.W;
   const T* guide_b = guide + b * HW;
   const T* gout_b = grad_out + (b * s.Cout + cc.co_lo) * HW;
   const T* in_b = input + (b * s.Cin + cc.ci_lo) * HW;
   const int n_stage = static_cast<int>(cc.n_co + cc.n_ci), n_co = static_cast<int>(cc.n_co);
+  // 16-byte copies where every run of kVectorPixels<T> staged pixels is one aligned run in
+  // memory: the rounds then hold whole runs (P, the cell's width and W multiples of one).
+  constexpr int VP = kVectorPixels<T>;
+  const bool vector_gather = ASYNC && (reinterpret_cast<uintptr_t>(grad_out) | reinterpret_cast<uintptr_t>(input)) % 16 == 0 &&
+                             P % VP == 0 && s.W % VP == 0 && xa % VP == 0 && width % VP == 0;
 
   // Staging runs kBuffers - 1 rounds ahead of the sums: `ahead` is the next round to
   // stage, into buffer `staged` % kBuffers (free: the round last in it is summed).
-  const GridRounds<A> rounds{gy_begin, gy_end, s.GD, s.H, s.GH, width, ZC, P};
+  int64_t* row_start = reinterpret_cast<int64_t*>(smem_raw + row_table_offset(l, sizeof(A), kBuffers));
+  for (int64_t r = threadIdx.x; r <= gy_end - gy_begin; r += blockDim.x)
+    row_start[r] = first_pixel_from_cell<A>(gy_begin + r, s.H, s.GH);
+  __syncthreads();
+  const GridRounds rounds{gy_begin, gy_end, s.GD, width, row_start, ZC, P};
   GridRound ahead = rounds.first();
   int staged = 0;
   auto stage_next = [&]() {
@@ -1121,7 +1223,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
     const int count = ahead.valid ? static_cast<int>(min(static_cast<int64_t>(P), ahead.n - ahead.base)) : 0;
     stage_weights<T, A, ZC>(s, ahead, count, gx, xa, width, guide_b, st);
     __syncthreads();  // the offsets in (and, ASYNC, the copies of the round before landed)
-    stage_values<ASYNC>(st, count, stride, n_co, n_stage, gout_b, in_b, HW);
+    stage_values<ASYNC>(st, count, stride, n_co, n_stage, gout_b, in_b, HW, vector_gather);
     if constexpr (ASYNC) {
       __pipeline_commit();
     } else {
@@ -1130,6 +1232,10 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
     if (ahead.valid) rounds.next(ahead);
     ++staged;
   };
+  for (int buffer = 0; buffer < kBuffers; ++buffer) {  // (before the first round's barrier)
+    A* ones = grid_stage<A, ZC>(smem_raw, l, buffer).in + l.stage_ci * stride;
+    for (int k = threadIdx.x; k < stride; k += blockDim.x) ones[k] = A(1);
+  }
   if constexpr (ASYNC) stage_next();
   int summed = 0;  // rounds summed so far
 
@@ -1143,10 +1249,13 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
 #pragma unroll
         for (int j = 0; j < ZC; ++j) sums[r][side][j] = A(0);
 
-    // Stores row 0 of the sums at dest(side, bin) (the element offset of channel c_begin,
-    // or -1 for a cell outside the grid) and moves row 1 into row 0. With several parts,
-    // their fixed-order sum.
-    auto flush = [&](auto dest) {
+    // Stores row 0 of the sums and moves row 1 into row 0. Side `side`, bin j of channel
+    // c_begin goes to element base + side * side_step + j * bin_step, where cell gx + side
+    // and bin z_begin + j are in the grid. With several parts, their fixed-order sum.
+    auto flush = [&](int64_t base, int64_t side_step, int64_t bin_step) {
+      auto dest = [&](int side, int j) -> int64_t {
+        return gx + side < s.GW && z_begin + j < s.GD ? base + side * side_step + j * bin_step : -1;
+      };
       if (l.parts == 1) {
         if (active) {
 #pragma unroll
@@ -1187,56 +1296,76 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
     };
 
     for (int64_t gy = gy_begin; gy < gy_end; ++gy) {
-      const int64_t ya = first_pixel_from_cell<A>(gy, s.H, s.GH), yb = first_pixel_from_cell<A>(gy + 1, s.H, s.GH);
-      const int64_t n = (yb - ya) * width;
+      const int64_t n = (row_start[gy - gy_begin + 1] - row_start[gy - gy_begin]) * width;
+      int64_t col = 0;  // the column (from xa) of the round's first pixel
       for (int64_t base = 0; base < n; base += P) {
         const int count = static_cast<int>(min(static_cast<int64_t>(P), n - base));
         if constexpr (ASYNC) __pipeline_wait_prior(0);  // this round's copies (this thread's)
         stage_next();  // ASYNC: the next round; else this one
         const GridStage<A> st = grid_stage<A, ZC>(smem_raw, l, summed % kBuffers);
-        if (active) {
-          const A* gorow = st.gout + row_out * stride;
-          const A* inrow = st.in + row_in * stride;
-          constexpr int ZP = padded_depth(ZC), SW = staged_weights(ZC);
+        const A* gorow = st.gout + row_out * stride;
+        const A* inrow = st.in + row_in * stride;
+        constexpr int ZP = padded_depth(ZC), SW = staged_weights(ZC), SUMMED = summed_weights(ZC);
+        // The round's pixels [k0, k0 + len) of one pixel row at a time.
+        for (int k0 = 0, len; k0 < count; k0 += len) {
+          len = static_cast<int>(min(static_cast<int64_t>(count - k0), width - col));
+          col = col + len == width ? 0 : col + len;
+          if (!active) continue;
+          A xz[2][ZC];  // the pixel row's sums by cell column and bin
+#pragma unroll
+          for (int sx = 0; sx < 2; ++sx)
+#pragma unroll
+            for (int j = 0; j < ZC; ++j) xz[sx][j] = A(0);
+          // (one part: a step known at compile time, so the unrolled loads take fixed offsets)
+          auto sum_row = [&](auto one_part) {
+            const int step = one_part ? 1 : l.parts;
 #pragma unroll 4
-          for (int k = part; k < count; k += l.parts) {
-            const A d = gorow[k] * (is_input ? inrow[k] : A(1));
-            // Broadcast loads: one pixel for the whole part.
-            if constexpr (weight_products(ZC)) {
-              A w[SW];
-              load_run<SW, true>(st.w + SW * k, w);
+            for (int k = k0 + part; k < k0 + len; k += step) {
+              const A d = gorow[k] * inrow[k];
+              // Broadcast loads: one pixel for the whole part.
+              if constexpr (weight_products(ZC)) {
+                A w[SUMMED];
+                load_run<SUMMED, true>(st.w + SW * k, w);
 #pragma unroll
-              for (int cell = 0; cell < 4; ++cell)
+                for (int sx = 0; sx < 2; ++sx)
 #pragma unroll
-                for (int j = 0; j < ZC; ++j) sums[cell / 2][cell % 2][j] += d * w[cell * ZC + j];
-            } else {
-              A w4[4], wz[ZP];
-              load_run<4, true>(st.w + SW * k, w4);
-              load_run<ZP, true>(st.w + SW * k + 4, wz);
+                  for (int j = 0; j < ZC; ++j) xz[sx][j] += d * w[sx * ZC + j];
+              } else {
+                A wx[4], wz[ZP];
+                load_run<4, true>(st.w + SW * k, wx);
+                load_run<ZP, true>(st.w + SW * k + 4, wz);
 #pragma unroll
-              for (int cell = 0; cell < 4; ++cell) w4[cell] *= d;
+                for (int sx = 0; sx < 2; ++sx) {
+                  const A dx = d * wx[sx];
 #pragma unroll
-              for (int cell = 0; cell < 4; ++cell)
-#pragma unroll
-                for (int j = 0; j < ZC; ++j) sums[cell / 2][cell % 2][j] += w4[cell] * wz[j];
+                  for (int j = 0; j < ZC; ++j) xz[sx][j] += dx * wz[j];
+                }
+              }
             }
+          };
+          if (l.parts == 1) {
+            sum_row(std::true_type{});
+          } else {
+            sum_row(std::false_type{});
           }
+          A wy[2];
+          load_channels<2, true>(st.w + SW * k0 + y_weights_at(ZC), wy);
+#pragma unroll
+          for (int sy = 0; sy < 2; ++sy)
+#pragma unroll
+            for (int sx = 0; sx < 2; ++sx)
+#pragma unroll
+              for (int j = 0; j < ZC; ++j) sums[sy][sx][j] += wy[sy] * xz[sx][j];
         }
         ++summed;
         __syncthreads();  // the round's buffer free for the round after next
       }
-      flush([&](int side, int j) -> int64_t {
-        const int64_t z = z_begin + j;
-        return gx + side < s.GW && z < s.GD ? ws.part(s, side, b, z, gy, gx + side) + c_begin : -1;
-      });
+      flush(ws.part(s, 0, b, z_begin, gy, gx) + c_begin, ws.part_side + s.Cg, s.GH * s.GW * s.Cg);
     }
     // The carry into the next segment's first row (zero past the grid's last row: taps
     // there clamp onto the last row).
     if (gy_end < s.GH)
-      flush([&](int side, int j) -> int64_t {
-        const int64_t z = z_begin + j;
-        return gx + side < s.GW && z < s.GD ? ws.spill(s, side, seg, b, z, gx + side) + c_begin : -1;
-      });
+      flush(ws.spill(s, 0, seg, b, z_begin, gx) + c_begin, ws.spill_side + s.Cg, s.GW * s.Cg);
   }
 }
 
@@ -1311,7 +1440,7 @@ cudaError_t launch_backward_grid(const SliceShape& s, const GridGradLayout& l, c
       kernel = grid_blocks_per_sm() == 2 ? backward_grid_kernel<T, A, ZC, 2, true>
                                          : backward_grid_kernel<T, A, ZC, 3, true>;
   }
-  const size_t smem = l.smem_bytes(sizeof(A), async ? 2 : 1);
+  const size_t smem = grid_grad_smem(l, sp, sizeof(A), async ? 2 : 1);
   cudaError_t e;
   if (smem > 48 * 1024) {  // two staging buffers, or extreme channel counts
     e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(smem));
@@ -1442,7 +1571,7 @@ cudaError_t channel_last_grid(const SliceShape& s, const T* grid, T* grid_cl, cu
 template <typename A>
 int64_t backward_grid_workspace(const SliceShape& s) {
   if (s.B * s.Cg * s.GD * s.GH * s.GW == 0) return 0;
-  const GridGradLayout l = grid_grad_layout(s, sizeof(A));
+  const GridGradLayout l = grid_grad_layout<A>(s);
   return GridGradWorkspace(s, grid_grad_split(s, l)).elements();
 }
 template int64_t backward_grid_workspace<float>(const SliceShape&);
@@ -1452,7 +1581,7 @@ template <typename T, typename A>
 cudaError_t backward_grid(const SliceShape& s, const T* guide, const T* input, const T* grad_out,
                           A* work, T* grad_grid, cudaStream_t stream) {
   if (s.B * s.Cg * s.GD * s.GH * s.GW == 0) return cudaSuccess;
-  const GridGradLayout l = grid_grad_layout(s, sizeof(A));
+  const GridGradLayout l = grid_grad_layout<A>(s);
   const GridGradSplit sp = grid_grad_split(s, l);
   switch (l.zc) {
     case 1: return launch_backward_grid<T, A, 1>(s, l, sp, guide, input, grad_out, work, grad_grid, stream);
