@@ -873,7 +873,8 @@ GridGradLayout grid_grad_layout(const SliceShape& s) {
   const size_t acc = sizeof(A), budget = 48 * 1024;  // per staging buffer, and for the parts' reduction
   const int64_t chunks = (s.Cg + kThreads - 1) / kThreads;
   // A round holds pixels of one cell row: a buffer for more than the largest cell row has
-  // (in whole warps) would go unused (LLT's 8x8-pixel cells: 64).
+  // (in whole warps) would go unused (4-pixel cells: 64; with LLT's 8-pixel cells the first
+  // cell row, 12 x 12 pixels, keeps kMaxStagePixels).
   const int64_t cell_row = widest_cell<A>(s.H, s.GH) * widest_cell<A>(s.W, s.GW);
   const int pixels = static_cast<int>(std::min<int64_t>(kMaxStagePixels, std::max<int64_t>(32, (cell_row + 31) / 32 * 32)));
   GridGradLayout l{static_cast<int>((s.Cg + chunks - 1) / chunks), 1, pixels, depth_chunk(s.GD), 0, 0};
