@@ -61,7 +61,8 @@ def harness(tmp_path_factory):
 # several (few channels), segments of several cell rows (B*GW >= 512 columns) and of one,
 # a deep grid (two passes over the depth bins), grids finer than the image, cells whose
 # pixel rows are aligned runs (the grid gradient's 16-byte gather: 8-pixel cells, rounds of
-# whole pixel rows) and pixel rows longer than a round (the row sums end mid-row). The group
+# whole pixel rows), those with one thread group as well (LLT's shapes at camera size) and
+# pixel rows longer than a round (the row sums end mid-row). The group
 # shapes with compile-time kernels and wide cells also take the row-blending pixel kernels
 # (ROW_BLENDING): with 2, 4 (HDRNet's 3 + offset) and 8 coefficients per output channel, a
 # last channel chunk shorter than 16, groups ending inside a chunk and more groups than
@@ -77,6 +78,7 @@ CASES = {
     "rows-eight-coefficients": dict(B=2, groups=1, kin=8, kout=3, has_offset=False, mode="hdrnet", GD=4, GH=2, GW=6, H=11, W=40),
     "gather-16-byte-runs": dict(B=1, groups=4, kin=4, kout=2, has_offset=False, mode="llt", GD=3, GH=3, GW=5, H=24, W=40),
     "cell-rows-wider-than-a-round": dict(B=1, groups=1, kin=3, kout=3, has_offset=True, mode="hdrnet", GD=4, GH=2, GW=2, H=6, W=300),
+    "llt-8-pixel-cells": dict(B=1, groups=16, kin=4, kout=4, has_offset=False, mode="llt", GD=3, GH=3, GW=5, H=24, W=40),
 }
 ROW_BLENDING = {"llt-256-channels", "hdrnet-few-channels", "rows-two-coefficients-short-chunk",
                 "rows-eight-coefficients"}
