@@ -1,10 +1,11 @@
 """Builds bilateral_slice's compiled extension (bilateral_slice._C).
 
 C++ always; CUDA when a CUDA toolkit and a CUDA build of torch are present.
-Switches (see bilateral_slice/_build_config.py):
+Switches (see bilateral_slice/_build_config.py and README's build switch table):
   BILATERAL_SLICE_NO_EXTENSION=1   install the pure-Python package only
   BILATERAL_SLICE_FORCE_CUDA=1|0   force the CUDA sources on or off
-  BILATERAL_SLICE_CUDA_ARCHS=90    compute capabilities to build for
+  BILATERAL_SLICE_CUDA_ARCHS=90    compute capabilities to build SASS for (PTX of the newest)
+  BILATERAL_SLICE_NATIVE_ARCH=1    also -march=native (local builds; not portable)
 Install with `pip install --no-build-isolation .` so that pip builds against the
 torch you have instead of pulling another one into an isolated build environment.
 """
@@ -56,7 +57,7 @@ def extensions(cfg):
         name="bilateral_slice._C",
         sources=cfg.CPU_SOURCES + (cfg.CUDA_SOURCES if with_cuda else []),
         define_macros=macros,
-        extra_compile_args={"cxx": cfg.CXX_FLAGS, "nvcc": cfg.nvcc_flags()},
+        extra_compile_args={"cxx": cfg.cxx_flags(), "nvcc": cfg.nvcc_flags() if with_cuda else []},
         extra_link_args=cfg.LINK_FLAGS,
     )
     ext = (cpp_extension.CUDAExtension if with_cuda else cpp_extension.CppExtension)(**kwargs)

@@ -29,10 +29,12 @@ def unavailable_reason(backend, device, dtype=None):
     device = torch.device(device)
     if backend not in BACKENDS:
         return f"unknown backend {backend!r}; choose one of {('auto',) + BACKENDS}"
-    if device.type not in ("cpu", "cuda"):
-        return f"device type {device.type!r} is not supported (cpu or cuda)"
+    if device.type not in ("cpu", "cuda", "meta"):
+        return f"device type {device.type!r} is not supported (cpu, cuda, or meta for shapes only)"
     if backend == "reference":
         return None
+    if device.type == "meta":  # the ops' fake kernels give the outputs' shapes
+        return _extension.UNAVAILABLE_REASON if backend == "native" and _extension.C is None else None
     if backend == "native":
         if _extension.C is None:
             return _extension.UNAVAILABLE_REASON
@@ -63,6 +65,10 @@ def resolve_backend(backend, device, dtype=None):
     """The concrete backend to use; raises BackendUnavailableError with the reason."""
     if backend == "auto":
         forced = os.environ.get(ENV_BACKEND)
+        if forced and forced not in ("auto",) + BACKENDS:
+            raise BackendUnavailableError(
+                f"bilateral_slice: ${ENV_BACKEND}={forced!r} is not a backend; set it to one of "
+                f"{('auto',) + BACKENDS} or unset it")
         if forced and forced != "auto":
             backend = forced
         else:

@@ -21,38 +21,62 @@ CUDA_SOURCES = [
 # Torch-free kernel files: CI compiles these alone with nvcc to catch build errors.
 CUDA_KERNEL_SOURCES = [os.path.join(CSRC, "cuda", "bilateral_slice_kernels.cu")]
 
-# -ffp-contract=off: the same rounding in every target clone of the CPU kernels.
-CXX_FLAGS = ["-O3", "-std=c++17", "-fopenmp", "-march=native"]
+# CPU: portable by default. The kernels are compiled for AVX-512, AVX2+FMA and baseline
+# x86-64 inside cpu/bilateral_slice_cpu.cpp (#pragma GCC target regions) and chosen at run
+# time, so these flags name no CPU. -ffp-contract=off: no fused multiply-adds where the
+# source has none, so that every instruction-set path rounds alike (the same bits).
+CXX_FLAGS = ["-O3", "-std=c++17", "-fopenmp", "-ffp-contract=off"]
+# BILATERAL_SLICE_NATIVE_ARCH=1 (local builds only): also -march=native, for the machine that
+# builds it; such a build may not run on another CPU.
+NATIVE_ARCH_FLAGS = ["-march=native"]
 LINK_FLAGS = ["-fopenmp"]
-# sm_90 (Hopper) first; the others keep the wheel usable on common older cards.
+# CUDA: SASS for each of these compute capabilities, and PTX of the newest, which the driver
+# compiles for any newer card (Blackwell's sm_100 and sm_120 included) on first use.
 CUDA_ARCHS = ["80", "86", "89", "90"]
-NVCC_FLAGS = ["-O3", "-std=c++17", "--expt-relaxed-constexpr", "-lineinfo"] + [
-    f"-gencode=arch=compute_{a},code=sm_{a}" for a in CUDA_ARCHS
-]
-NVCC_CHECK_FLAGS = ["-O3", "-std=c++17", "--expt-relaxed-constexpr", "-arch=sm_90"]
+NVCC_BASE_FLAGS = ["-O3", "-std=c++17", "--expt-relaxed-constexpr", "-lineinfo"]
+# CI's compile check (no GPU there) builds what a build for these carries: SASS and PTX.
+CHECK_CUDA_ARCHS = ["90"]
 
-# Environment switches read by setup.py.
+# Environment switches read by setup.py (README's build switch table).
 ENV_SKIP_EXTENSION = "BILATERAL_SLICE_NO_EXTENSION"  # "1": pure-Python install
 ENV_FORCE_CUDA = "BILATERAL_SLICE_FORCE_CUDA"  # "1": build CUDA, "0": never, unset: auto
 ENV_CUDA_ARCHS = "BILATERAL_SLICE_CUDA_ARCHS"  # e.g. "90" or "80;90": overrides CUDA_ARCHS
+ENV_NATIVE_ARCH = "BILATERAL_SLICE_NATIVE_ARCH"  # "1": -march=native (not portable)
+
+
+def cxx_flags():
+    """C++ flags: the portable ones, plus -march=native where the switch asks for it."""
+    return CXX_FLAGS + (NATIVE_ARCH_FLAGS if os.environ.get(ENV_NATIVE_ARCH) == "1" else [])
+
+
+def cuda_archs():
+    """The compute capabilities to build SASS for: the switch's, else CUDA_ARCHS."""
+    env = os.environ.get(ENV_CUDA_ARCHS)
+    archs = [a.strip() for a in env.replace(",", ";").split(";")] if env else CUDA_ARCHS
+    archs = [a for a in archs if a]
+    if not archs or not all(a.isdigit() for a in archs):
+        raise ValueError(f"{ENV_CUDA_ARCHS}={env!r}: expected compute capabilities such as 90 or 80;90")
+    return archs
 
 
 def nvcc_flags(archs=None):
-    """nvcc flags for the given compute capabilities (default: CUDA_ARCHS or the env switch)."""
-    env = os.environ.get(ENV_CUDA_ARCHS)
-    if archs is None:
-        archs = env.replace(",", ";").split(";") if env else CUDA_ARCHS
-    base = [f for f in NVCC_FLAGS if not f.startswith("-gencode")]
-    return base + [f"-gencode=arch=compute_{a},code=sm_{a}" for a in archs if a]
+    """nvcc flags: SASS for each compute capability, PTX for the newest of them."""
+    archs = cuda_archs() if archs is None else archs
+    newest = max(archs, key=int)
+    return NVCC_BASE_FLAGS + [f"-gencode=arch=compute_{a},code=sm_{a}" for a in archs] + [
+        f"-gencode=arch=compute_{newest},code=compute_{newest}"
+    ]
 
 
 if __name__ == "__main__":  # used by .ci/compile_cuda_kernels.sh
     import sys
 
     what = sys.argv[1] if len(sys.argv) > 1 else ""
-    if what == "--nvcc-check-flags":
-        print(" ".join(NVCC_CHECK_FLAGS))
+    if what == "--nvcc-flags":
+        print(" ".join(nvcc_flags()))
+    elif what == "--nvcc-check-flags":
+        print(" ".join(nvcc_flags(CHECK_CUDA_ARCHS)))
     elif what == "--cuda-kernel-sources":
         print(" ".join(CUDA_KERNEL_SOURCES))
     else:
-        sys.exit("usage: _build_config.py --nvcc-check-flags | --cuda-kernel-sources")
+        sys.exit("usage: _build_config.py --nvcc-flags | --nvcc-check-flags | --cuda-kernel-sources")

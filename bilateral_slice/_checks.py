@@ -97,3 +97,11 @@ def check_args(grid, guide, input, groups, has_offset, mode) -> SliceShape:
             f"(Cin={Cin}, groups={groups}, has_offset={has_offset})"
         )
     return SliceShape(B, Cg, GD, GH, GW, H, W, Cin, groups, kin, K, Cg // (groups * K))
+
+
+def check_grad_output(grad_output, shape: SliceShape):
+    """The backward ops' grad_output: (B, Cout, H, W) of the forward's output."""
+    want = (shape.B, shape.Cout, shape.H, shape.W)
+    if not isinstance(grad_output, torch.Tensor) or tuple(grad_output.shape) != want:
+        got = tuple(grad_output.shape) if isinstance(grad_output, torch.Tensor) else type(grad_output).__name__
+        raise ValueError(f"bilateral_slice: grad_output must be {want}, got {got}")

@@ -253,9 +253,9 @@ def backward_grid_kernel(guide: wp.array(dtype=Any, ndim=3), inp: wp.array(dtype
 # Threads the kernels aim at on a GPU where images x channels x cells (or x pixels) give
 # too few to hide memory latency: the grid gradient splits each cell's footprint into row
 # ranges ("parts", summed afterwards in a fixed order), of at least _MIN_ROWS_PER_PART
-# rows; the forward splits the groups into chunks. (Measured on an H100,
-# bench/results/NVIDIA-H100-80GB-HBM3/warp_changes_ab.txt: shorter parts were slower at
-# HDRNet's large footprints; chunks made backward_pixels slower, so it has none.) Warp
+# rows; the forward splits the groups into chunks. (Measured on an H100, docs/design.md:
+# shorter parts were slower at HDRNet's large footprints; chunks made backward_pixels
+# slower, so it has none.) Warp
 # runs a CPU launch as one loop: there, more threads only cost partial sums.
 _GRID_GRAD_THREADS_CUDA = 1 << 19
 _MIN_ROWS_PER_PART = 11

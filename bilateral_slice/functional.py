@@ -26,7 +26,8 @@ def bilateral_slice_apply(grid, guide, input, groups=1, has_offset=False, mode="
         (B, Cout, H, W) with Cout = Cg / (Cin/groups + has_offset).
     """
     guide = normalize_guide(guide)
-    if isinstance(input, torch.Tensor) and torch.is_autocast_enabled(input.device.type):
+    if (isinstance(input, torch.Tensor) and input.device.type in ("cpu", "cuda")
+            and torch.is_autocast_enabled(input.device.type)):
         # Under autocast the three may arrive in different dtypes: run in float32, as
         # the ops' registered autocast rule does for direct calls.
         grid, guide, input = (t.float() if isinstance(t, torch.Tensor) and t.is_floating_point()

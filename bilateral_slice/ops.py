@@ -11,17 +11,18 @@ tensor for a gradient that output_mask does not ask for.
 import torch
 
 from . import _extension
+from ._checks import check_args, check_grad_output
 
 LIB = "bilateral_slice"
 
 
 def _fake_forward(grid, guide, input, groups, has_offset, mode):
-    kin = input.shape[1] // groups
-    cout = grid.shape[1] // (kin + int(has_offset))
-    return input.new_empty(input.shape[0], cout, input.shape[2], input.shape[3])
+    s = check_args(grid, guide, input, groups, has_offset, mode)
+    return input.new_empty(s.B, s.Cout, s.H, s.W)
 
 
 def _fake_backward(grad_output, grid, guide, input, groups, has_offset, mode, output_mask):
+    check_grad_output(grad_output, check_args(grid, guide, input, groups, has_offset, mode))
     return tuple(
         t.new_empty(t.shape) if need else t.new_empty(0)
         for t, need in zip((grid, guide, input), output_mask)
@@ -68,6 +69,7 @@ def warp_forward(grid: torch.Tensor, guide: torch.Tensor, input: torch.Tensor, g
                  has_offset: bool, mode: str) -> torch.Tensor:
     from . import _warp_kernels
 
+    check_args(grid, guide, input, groups, has_offset, mode)  # a public op: the same checks as the API
     return _warp_kernels.forward(grid, guide, input, groups, has_offset, mode)
 
 
@@ -77,8 +79,20 @@ def warp_backward(grad_output: torch.Tensor, grid: torch.Tensor, guide: torch.Te
                   output_mask: list[bool]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     from . import _warp_kernels
 
+    check_grad_output(grad_output, check_args(grid, guide, input, groups, has_offset, mode))
     return _warp_kernels.backward(grad_output, grid, guide, input, groups, has_offset, mode,
                                   output_mask)
 
 
 _register(warp_forward, warp_backward)
+
+
+def _no_double_backward(ctx, *grads):
+    raise RuntimeError(
+        "bilateral_slice: second derivatives (double backward) of bilateral_slice_apply are not implemented "
+        "by the warp backend; use backend='reference' to differentiate its gradients")
+
+
+# The backward op's results are correct first derivatives; differentiating them raises
+# (as the native backend's do, csrc/bilateral_slice/autograd.cpp), never gives zeros.
+torch.library.register_autograd(warp_backward, _no_double_backward, setup_context=lambda ctx, inputs, output: None)

@@ -1,33 +1,75 @@
 """Pure-PyTorch reference of bilateral_slice_apply: the tests' oracle and the
-"reference" backend. It materialises the sliced coefficients, as a user of
-grid_sample / interpolate would; see docs/semantics.md for the contract.
+"reference" backend. It materialises the sliced coefficients, as a user of plain PyTorch
+would (see docs/semantics.md for the contract), and reads exactly the taps that the
+contract names, with the same clamped indices and weights as the kernels: non-finite
+values (NaN, Inf) therefore reach the same outputs and gradients on every backend.
+
+The grid is interpolated separably: along x and then y by gathering the two clamped taps
+of each pixel column and row (index_select, weights broadcast), then along depth by
+gathering each pixel's two depth taps. Ordinary differentiable PyTorch throughout, so
+autograd gives its gradients, and its second derivatives too.
 """
 
 import torch
-import torch.nn.functional as F
 
 from ._checks import SliceShape, check_args, normalize_guide
+
+
+def _spatial_taps(size, cells, grid):
+    """u = (x + 0.5) * cells / size - 0.5, the two taps clamped to the grid: indices (size,)
+    and weights (size,) in the grid's dtype, computed as the kernels compute them."""
+    x = torch.arange(size, device=grid.device, dtype=grid.dtype)
+    u = (x + 0.5) * cells / size - 0.5
+    f = torch.floor(u)
+    t = u - f
+    k = f.long()
+    return (k.clamp(0, cells - 1), (k + 1).clamp(0, cells - 1)), (1 - t, t)
+
+
+def _lerp_axis(grid, dim, size, cells):
+    (i0, i1), (w0, w1) = _spatial_taps(size, cells, grid)
+    shape = [1] * grid.dim()
+    shape[dim] = size
+    return grid.index_select(dim, i0) * w0.view(shape) + grid.index_select(dim, i1) * w1.view(shape)
+
+
+def _depth_taps(guide, GD, mode):
+    """The two depth taps of every pixel, (B, 1, H, W) each: indices and weights, with the
+    kernels' derivatives with respect to the guide (+-GD a tap, also where the hdrnet
+    position is clamped: both taps then read one bin and cancel). A NaN guide reads bin 0
+    with NaN weights and NaN derivatives; in llt mode a tap outside the bins reads bin 0
+    with weight zero."""
+    gd = float(GD)
+    z = guide[:, None] * gd - (0.0 if mode == "llt" else 0.5)
+    zd = z.detach()
+    nan = torch.isnan(zd)
+    zero = torch.zeros_like(z)
+    # The clamp moves the value only (in llt mode a position outside the bins has no tap
+    # anyway): the slope in the guide stays GD where z is finite; a NaN gives NaN for both.
+    zc = zd.clamp(-1.0, gd) + torch.where(torch.isfinite(zd), z - zd, zero)
+    zc = zc + torch.where(nan, (z - zd) * torch.where(nan, zd, zero), zero)
+    f = torch.floor(zc.detach())
+    t = zc - f
+    k = torch.where(nan, torch.zeros_like(f), f).long()
+    if mode == "hdrnet":
+        idx = (k.clamp(0, GD - 1), (k + 1).clamp(0, GD - 1))
+        w = (1 - t, t)
+    else:
+        outside = (zd <= -1) | (zd >= gd)
+        in0, in1 = (k >= 0) & ~outside, (k + 1 < GD) & ~outside
+        idx = (torch.where(in0, k, 0), torch.where(in1, k + 1, 0))
+        w = ((1 - t) * in0, t * in1)
+    return tuple(torch.where(nan, 0, i) for i in idx), w
 
 
 def slice_coefficients(grid, guide, mode):
     """Per-pixel coefficients (B, Cg, H, W) of the grid sliced by the guide (B, H, W)."""
     B, Cg, GD, GH, GW = grid.shape
     H, W = guide.shape[-2:]
-    if mode == "hdrnet":
-        xs = (torch.arange(W, device=grid.device, dtype=grid.dtype) + 0.5) * (2.0 / W) - 1
-        ys = (torch.arange(H, device=grid.device, dtype=grid.dtype) + 0.5) * (2.0 / H) - 1
-        coords = torch.stack(
-            [xs.expand(B, H, W), ys[:, None].expand(B, H, W), 2 * guide - 1], dim=-1
-        )
-        return F.grid_sample(
-            grid, coords[:, None], mode="bilinear", padding_mode="border", align_corners=False
-        )[:, :, 0]
-    # llt: bilinear spatial upsample of every depth bin, then tent weights over the bins.
-    up = F.interpolate(grid.reshape(B, Cg * GD, GH, GW), size=(H, W), mode="bilinear",
-                       align_corners=False).reshape(B, Cg, GD, H, W)
-    bins = torch.arange(GD, device=grid.device, dtype=grid.dtype).view(1, GD, 1, 1)
-    weights = torch.relu(1 - (bins - guide[:, None] * GD).abs())  # (B, GD, H, W)
-    return (up * weights[:, None]).sum(2)
+    up = _lerp_axis(_lerp_axis(grid, 4, W, GW), 3, H, GH)  # (B, Cg, GD, H, W)
+    (i0, i1), (w0, w1) = _depth_taps(guide, GD, mode)
+    at = lambda i: up.gather(2, i[:, None].expand(B, Cg, 1, H, W))[:, :, 0]  # noqa: E731
+    return w0 * at(i0) + w1 * at(i1)
 
 
 def apply_coefficients(coef, input, shape: SliceShape, has_offset):

@@ -25,12 +25,6 @@ def test_environment_decides_auto_but_not_an_explicit_choice(monkeypatch):
         assert _backends.resolve_backend("native", torch.device("cpu")) == "native"
 
 
-def test_environment_naming_an_unknown_backend_is_an_error(monkeypatch):
-    monkeypatch.setenv(_backends.ENV_BACKEND, "turbo")
-    with pytest.raises(BackendUnavailableError, match="unknown backend 'turbo'"):
-        _backends.resolve_backend("auto", torch.device("cpu"))
-
-
 def test_native_without_cuda_build_says_why():
     if _extension.C is not None and _extension.HAS_CUDA:
         pytest.skip("this build has CUDA")

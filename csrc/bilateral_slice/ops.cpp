@@ -14,6 +14,15 @@ TORCH_LIBRARY(bilateral_slice, m) {
   m.def(
       "backward(Tensor grad_output, Tensor grid, Tensor guide, Tensor input, int groups, "
       "bool has_offset, str mode, bool[3] output_mask) -> (Tensor, Tensor, Tensor)");
+  // Private: the CPU kernels of one instruction set (cpu/bilateral_slice_cpu.cpp), and
+  // those this CPU runs with this build, best first; for tests and benchmarks.
+  m.def("_cpu_isas() -> str[]");
+  m.def(
+      "_forward_cpu_isa(Tensor grid, Tensor guide, Tensor input, int groups, bool has_offset, "
+      "str mode, str isa) -> Tensor");
+  m.def(
+      "_backward_cpu_isa(Tensor grad_output, Tensor grid, Tensor guide, Tensor input, int groups, "
+      "bool has_offset, str mode, bool[3] output_mask, str isa) -> (Tensor, Tensor, Tensor)");
 }
 
 namespace {

@@ -1,407 +1,124 @@
-// Fused CPU kernels of bilateral_slice (forward and backward), parallel with
-// at::parallel_for. The sliced coefficients exist only for a 32-pixel row segment at a
-// time, never for the image.
-//
-// Slicing a segment: the grid is read in a channel-last copy (B, GD, GH, GW, Cg); the
-// segment's row first interpolates the few grid columns it touches along y (R below),
-// then each pixel blends four channel vectors of R (two x taps, two depth taps).
-// The grid gradient is summed per band of rows in a fixed order and combined in a
-// fixed order, so results are bitwise reproducible whatever the thread count.
+// The CPU implementation of bilateral_slice's operators: the kernels of kernels.h, compiled
+// for several x86-64 instruction sets in this one file and chosen at run time for the CPU
+// that loads the library, so that one build (a wheel) runs everywhere and fast where it can:
+//   avx512    AVX-512 F/BW/DQ/VL/CD with AVX2 and FMA (Skylake-SP and later; 256-bit vectors
+//             preferred, as GCC tunes for those CPUs, with the 512-bit block transposes);
+//   avx2      AVX2 and FMA (Haswell and later);
+//   baseline  x86-64 (SSE2), or an aarch64 build's baseline.
+// Every path rounds alike: the kernels' multiply-adds are explicit fused ones (std::fma: an
+// instruction with FMA, the C library's exact one on the baseline path) and the build sets
+// -ffp-contract=off (the compiler fuses nothing else), so all give the same bits
+// (tests/test_cpu_dispatch.py checks it through the private ops _forward_cpu_isa /
+// _backward_cpu_isa).
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
 #include <algorithm>
-#if defined(__AVX512F__)
-#include <immintrin.h>
-#endif
+#include <cmath>
+#include <string>
 #include <vector>
+#if defined(__GNUC__) && defined(__x86_64__)
+#include <immintrin.h>
+#define BS_CPU_X86_CLONES 1
+#else
+#define BS_CPU_X86_CLONES 0
+#endif
 
 #include "../bilateral_slice.h"
+
+#if BS_CPU_X86_CLONES
+#pragma GCC push_options
+// (GCC 12's AVX-512 intrinsics warn of their own placeholder operands.)
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wuninitialized"
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#pragma GCC target("avx512f,avx512bw,avx512dq,avx512vl,avx512cd,avx2,fma,bmi,bmi2,lzcnt,popcnt,prefer-vector-width=256")
+#define BS_CPU_ISA avx512
+#define BS_CPU_AVX512 1
+#include "kernels.h"
+#undef BS_CPU_AVX512
+#undef BS_CPU_ISA
+#pragma GCC diagnostic pop
+#pragma GCC pop_options
+
+#pragma GCC push_options
+#pragma GCC target("avx2,fma,bmi,bmi2,lzcnt,popcnt")
+#define BS_CPU_ISA avx2
+#define BS_CPU_AVX512 0
+#include "kernels.h"
+#undef BS_CPU_AVX512
+#undef BS_CPU_ISA
+#pragma GCC pop_options
+#endif
+
+#define BS_CPU_ISA baseline
+#define BS_CPU_AVX512 0
+#include "kernels.h"
+#undef BS_CPU_AVX512
+#undef BS_CPU_ISA
 
 namespace bilateral_slice {
 namespace {
 
+// One instruction set's kernels for element type T.
 template <typename T>
-std::vector<Taps<T>> axis_table(int64_t size, int64_t cells) {
-  std::vector<Taps<T>> table(size);
-  for (int64_t x = 0; x < size; ++x) table[x] = spatial_taps<T>(x, size, cells);
-  return table;
-}
+struct CpuKernels {
+  void (*forward)(const SliceShape&, const T*, const T*, const T*, T*);
+  void (*backward_pixels)(const SliceShape&, const T*, const T*, const T*, const T*, T*, T*);
+  void (*backward_grid)(const SliceShape&, const T*, const T*, const T*, T*);
+};
 
-// The two hot loops, compiled for AVX-512, AVX2+FMA and baseline x86-64, chosen at load
-// time, so one build runs fast on the machine it lands on. Rounding is the same in each:
-// the compiler contracts nothing across clones (-ffp-contract=off).
-#if defined(__GNUC__) && defined(__x86_64__)
-#define BS_MULTIVERSION
-#else
-#define BS_MULTIVERSION
+#define BS_CPU_KERNELS(ISA) \
+  CpuKernels<T> { cpu::ISA::forward_kernel<T>, cpu::ISA::backward_pixels_kernel<T>, cpu::ISA::backward_grid_kernel<T> }
+
+template <typename T>
+CpuKernels<T> kernels_for(const std::string& isa) {
+#if BS_CPU_X86_CLONES
+  if (isa == "avx512") return BS_CPU_KERNELS(avx512);
+  if (isa == "avx2") return BS_CPU_KERNELS(avx2);
 #endif
-
-// out[c] = sum_k w[k] * p[k][c], k < 4, over n channels; with dw, also dout.
-#define BS_DEFINE_BLEND(T)                                                                   \
-  BS_MULTIVERSION void blend4(const T* const* p, const T* w, int64_t n, T* __restrict__ out) { \
-    const T *p0 = p[0], *p1 = p[1], *p2 = p[2], *p3 = p[3];                                   \
-    const T w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];                                       \
-    for (int64_t c = 0; c < n; ++c) out[c] = w0 * p0[c] + w1 * p1[c] + w2 * p2[c] + w3 * p3[c]; \
-  }                                                                                          \
-  BS_MULTIVERSION void blend4x2(const T* const* p, const T* w, const T* dw, int64_t n,       \
-                                T* __restrict__ out, T* __restrict__ dout) {                 \
-    const T *p0 = p[0], *p1 = p[1], *p2 = p[2], *p3 = p[3];                                   \
-    const T w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];                                       \
-    const T d0 = dw[0], d1 = dw[1], d2 = dw[2], d3 = dw[3];                                   \
-    for (int64_t c = 0; c < n; ++c) {                                                         \
-      const T a = p0[c], b = p1[c], e = p2[c], f = p3[c];                                     \
-      out[c] = w0 * a + w1 * b + w2 * e + w3 * f;                                             \
-      dout[c] = d0 * a + d1 * b + d2 * e + d3 * f;                                            \
-    }                                                                                        \
-  }                                                                                          \
-  BS_MULTIVERSION void lerp2(const T* __restrict__ a, T wa, const T* __restrict__ b, T wb,   \
-                             int64_t n, T* __restrict__ out) {                               \
-    for (int64_t c = 0; c < n; ++c) out[c] = wa * a[c] + wb * b[c];                           \
-  }
-BS_DEFINE_BLEND(float)
-BS_DEFINE_BLEND(double)
-
-// y[c] += a * x[c] over n channels.
-#define BS_DEFINE_AXPY(T)                                                                \
-  BS_MULTIVERSION void axpy(int64_t n, T a, const T* __restrict__ x, T* __restrict__ y) { \
-    for (int64_t c = 0; c < n; ++c) y[c] += a * x[c];                                     \
-  }
-BS_DEFINE_AXPY(float)
-BS_DEFINE_AXPY(double)
-
-// Pixels are processed in row segments of kTile. A segment's channel rows are copied
-// into small plane-major tiles [channel][pixel], so that the per-pixel products of
-// apply and backward vectorise over the pixels of the segment; only the blend of the
-// eight taps runs per pixel, over channels.
-constexpr int64_t kTile = 16;
-
-// tile[c*kTile + j] = planes[c*HW + offset + j] for j < n, zero for n <= j < kTile:
-// the tile loops below always run over kTile pixels, a constant trip count that the
-// compiler turns into whole vector operations without remainder or alias checks.
-template <typename T>
-void load_rows(const T* planes, int64_t C, int64_t HW, int64_t offset, int64_t n, T* tile) {
-  // Plain loops, not std::copy: a memmove call per short row costs more than the copy.
-  for (int64_t c = 0; c < C; ++c) {
-    const T* src = planes + c * HW + offset;
-    T* dst = tile + c * kTile;
-    for (int64_t j = 0; j < n; ++j) dst[j] = src[j];
-    for (int64_t j = n; j < kTile; ++j) dst[j] = T(0);
-  }
+  TORCH_CHECK_VALUE(isa == "baseline", "bilateral_slice: no CPU kernels for instruction set '", isa, "'");
+  return BS_CPU_KERNELS(baseline);
 }
 
-// Row operations on tiles, kTile pixels each.
-template <typename T>
-inline void row_set(T* __restrict__ o, const T* __restrict__ a) {
-  for (int64_t j = 0; j < kTile; ++j) o[j] = a[j];
-}
-template <typename T>
-inline void row_zero(T* __restrict__ o) {
-  for (int64_t j = 0; j < kTile; ++j) o[j] = T(0);
-}
-template <typename T>
-inline void row_fma(T* __restrict__ o, const T* __restrict__ a, const T* __restrict__ b) {
-  for (int64_t j = 0; j < kTile; ++j) o[j] += a[j] * b[j];
-}
-
-// planes[c*HW + offset + j] = tile[c*kTile + j] for j < n.
-template <typename T>
-void store_rows(const T* tile, int64_t C, int64_t HW, int64_t offset, int64_t n, T* planes) {
-  for (int64_t c = 0; c < C; ++c) {
-    const T* src = tile + c * kTile;
-    T* dst = planes + c * HW + offset;
-    for (int64_t j = 0; j < n; ++j) dst[j] = src[j];
-  }
-}
-
-// Between the pixel-major vectors that the blends produce or consume, pix[j*C + c],
-// and the tiles' channel rows, rows[c*kTile + j] (j < kTile, c < C).
-template <typename T>
-void rows_from_pixels(const T* pix, int64_t C, T* rows) {
-  for (int64_t c = 0; c < C; ++c)
-    for (int64_t j = 0; j < kTile; ++j) rows[c * kTile + j] = pix[j * C + c];
-}
-template <typename T>
-void pixels_from_rows(const T* rows, int64_t C, T* pix) {
-  for (int64_t j = 0; j < kTile; ++j)
-    for (int64_t c = 0; c < C; ++c) pix[j * C + c] = rows[c * kTile + j];
-}
-
-#if defined(__AVX512F__)
-// dst[i*ds + k] = src[k*ss + i] for a 16x16 float block, through registers: a quarter
-// of an instruction per element instead of a scalar store each (kTile is 16 for this).
-inline void transpose16(const float* src, int64_t ss, float* dst, int64_t ds) {
-  __m512 r[16], t[16];
-  for (int i = 0; i < 16; ++i) r[i] = _mm512_loadu_ps(src + i * ss);
-  for (int i = 0; i < 16; i += 2) {
-    t[i] = _mm512_unpacklo_ps(r[i], r[i + 1]);
-    t[i + 1] = _mm512_unpackhi_ps(r[i], r[i + 1]);
-  }
-  for (int i = 0; i < 16; i += 4) {
-    r[i] = _mm512_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(1, 0, 1, 0));
-    r[i + 1] = _mm512_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(3, 2, 3, 2));
-    r[i + 2] = _mm512_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(1, 0, 1, 0));
-    r[i + 3] = _mm512_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(3, 2, 3, 2));
-  }
-  for (int i = 0; i < 4; ++i) {
-    t[i] = _mm512_shuffle_f32x4(r[i], r[i + 4], 0x88);
-    t[i + 4] = _mm512_shuffle_f32x4(r[i], r[i + 4], 0xdd);
-    t[i + 8] = _mm512_shuffle_f32x4(r[i + 8], r[i + 12], 0x88);
-    t[i + 12] = _mm512_shuffle_f32x4(r[i + 8], r[i + 12], 0xdd);
-  }
-  for (int i = 0; i < 8; ++i) {
-    r[i] = _mm512_shuffle_f32x4(t[i], t[i + 8], 0x88);
-    r[i + 8] = _mm512_shuffle_f32x4(t[i], t[i + 8], 0xdd);
-  }
-  for (int i = 0; i < 16; ++i) _mm512_storeu_ps(dst + i * ds, r[i]);
-}
-
-template <>
-void rows_from_pixels<float>(const float* pix, int64_t C, float* rows) {
-  static_assert(kTile == 16, "the AVX-512 transpose works on 16x16 blocks");
-  int64_t c = 0;
-  for (; c + 16 <= C; c += 16) transpose16(pix + c, C, rows + c * kTile, kTile);
-  for (; c < C; ++c)
-    for (int64_t j = 0; j < kTile; ++j) rows[c * kTile + j] = pix[j * C + c];
-}
-template <>
-void pixels_from_rows<float>(const float* rows, int64_t C, float* pix) {
-  int64_t c = 0;
-  for (; c + 16 <= C; c += 16) transpose16(rows + c * kTile, kTile, pix + c, C);
-  for (; c < C; ++c)
-    for (int64_t j = 0; j < kTile; ++j) pix[j * C + c] = rows[c * kTile + j];
-}
+// The instruction sets compiled in that this CPU runs, best first.
+std::vector<std::string> supported_isas() {
+  std::vector<std::string> isas;
+#if BS_CPU_X86_CLONES
+  __builtin_cpu_init();
+  const bool avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
+                    __builtin_cpu_supports("bmi") && __builtin_cpu_supports("bmi2") &&
+                    __builtin_cpu_supports("popcnt");
+  if (avx2 && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+      __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vl") &&
+      __builtin_cpu_supports("avx512cd"))
+    isas.push_back("avx512");
+  if (avx2) isas.push_back("avx2");
 #endif
-
-// Calls fn(b, y, x0, n) for every row segment, in parallel over segments.
-template <typename Fn>
-void for_each_segment(const SliceShape& s, Fn fn) {
-  const int64_t per_row = (s.W + kTile - 1) / kTile;
-  at::parallel_for(0, s.B * s.H * per_row, 1, [&](int64_t begin, int64_t end) {
-    for (int64_t seg = begin; seg < end; ++seg) {
-      const int64_t row = seg / per_row, x0 = (seg % per_row) * kTile;
-      fn(row / s.H, row % s.H, x0, std::min(kTile, s.W - x0));
-    }
-  });
+  isas.push_back("baseline");
+  return isas;
 }
 
-// Per-thread buffers, grown on demand and reused across segments and calls.
-template <typename T>
-T* scratch(std::vector<T>& v, int64_t n) {
-  if (static_cast<int64_t>(v.size()) < n) v.resize(n);
-  return v.data();
-}
-
-// Sliced coefficients of a segment of n pixels starting at tx[0] on row ty, as tiles
-// coef[c*kTile + j] and, for the guide gradient, their derivatives dcoef (either may be
-// null). grid_cl_b is this image's channel-last grid, guide the segment's guide values.
-template <typename T>
-void slice_segment(const SliceShape& s, const T* grid_cl_b, const Taps<T>& ty, const Taps<T>* tx,
-                   const T* guide, int64_t n, T* coef, T* dcoef) {
-  thread_local std::vector<T> buf;
-  const int64_t xa = tx[0].i0, ncell = tx[n - 1].i1 - xa + 1, Cg = s.Cg;
-  T* rows = scratch(buf, (s.GD * ncell + 2 * kTile) * Cg);  // R[z][k][c], then two pixel-major tiles
-  T* pix = rows + s.GD * ncell * Cg;
-  T* dpix = pix + kTile * Cg;
-  // R: the grid columns xa..xa+ncell-1 interpolated along y, for every depth bin.
-  for (int64_t z = 0; z < s.GD; ++z)
-    for (int64_t k = 0; k < ncell; ++k) {
-      const T* g0 = grid_cl_b + ((z * s.GH + ty.i0) * s.GW + xa + k) * Cg;
-      const T* g1 = grid_cl_b + ((z * s.GH + ty.i1) * s.GW + xa + k) * Cg;
-      lerp2(g0, ty.w0, g1, ty.w1, Cg, rows + (z * ncell + k) * Cg);
-    }
-  for (int64_t j = 0; j < n; ++j) {
-    const Taps<T> tz = depth_taps<T>(guide[j], s.GD, s.llt);
-    const Taps<T>& t = tx[j];
-    const T* p[4] = {rows + (tz.i0 * ncell + t.i0 - xa) * Cg, rows + (tz.i0 * ncell + t.i1 - xa) * Cg,
-                     rows + (tz.i1 * ncell + t.i0 - xa) * Cg, rows + (tz.i1 * ncell + t.i1 - xa) * Cg};
-    const T w[4] = {tz.w0 * t.w0, tz.w0 * t.w1, tz.w1 * t.w0, tz.w1 * t.w1};
-    const T dw[4] = {tz.dw0 * t.w0, tz.dw0 * t.w1, tz.dw1 * t.w0, tz.dw1 * t.w1};
-    if (coef && dcoef)
-      blend4x2(p, w, dw, Cg, pix + j * Cg, dpix + j * Cg);
-    else
-      blend4(p, coef ? w : dw, Cg, (coef ? pix : dpix) + j * Cg);
-  }
-  for (int64_t j = n; j < kTile; ++j)  // padding pixels of a short last segment
-    for (int64_t c = 0; c < Cg; ++c) pix[j * Cg + c] = dpix[j * Cg + c] = T(0);
-  if (coef) rows_from_pixels(pix, Cg, coef);
-  if (dcoef) rows_from_pixels(dpix, Cg, dcoef);
-}
-
-template <typename T>
-void forward_kernel(const SliceShape& s, const T* grid_cl, const T* guide, const T* input,
-                    T* out) {
-  const auto tx = axis_table<T>(s.W, s.GW), ty = axis_table<T>(s.H, s.GH);
-  const int64_t HW = s.H * s.W, grid_b = s.GD * s.GH * s.GW * s.Cg;
-  for_each_segment(s, [&](int64_t b, int64_t y, int64_t x0, int64_t n) {
-    thread_local std::vector<T> buf;
-    T* coef = scratch(buf, kTile * (s.Cg + s.Cin + s.Cout));
-    T* in = coef + kTile * s.Cg;
-    T* out_tile = in + kTile * s.Cin;
-    const int64_t p0 = y * s.W + x0;
-    load_rows(input + b * s.Cin * HW, s.Cin, HW, p0, n, in);
-    slice_segment(s, grid_cl + b * grid_b, ty[y], tx.data() + x0, guide + b * HW + p0, n, coef,
-                  static_cast<T*>(nullptr));
-    const T* a = coef;
-    T* o = out_tile;
-    for (int64_t g = 0; g < s.groups; ++g) {
-      const T* v = in + g * s.kin * kTile;
-      for (int64_t k = 0; k < s.kout; ++k, a += s.K * kTile, o += kTile) {
-        if (s.has_offset)
-          row_set(o, a + s.kin * kTile);
-        else
-          row_zero(o);
-        for (int64_t i = 0; i < s.kin; ++i) row_fma(o, a + i * kTile, v + i * kTile);
-      }
-    }
-    store_rows(out_tile, s.Cout, HW, p0, n, out + b * s.Cout * HW);
-  });
-}
-
-// Gradients of input and guide: per pixel, from that pixel's coefficients and their
-// derivatives with respect to the guide.
-template <typename T>
-void backward_pixels_kernel(const SliceShape& s, const T* grid_cl, const T* guide,
-                            const T* input, const T* grad_out, T* grad_input,
-                            T* grad_guide) {
-  const auto tx = axis_table<T>(s.W, s.GW), ty = axis_table<T>(s.H, s.GH);
-  const int64_t HW = s.H * s.W, grid_b = s.GD * s.GH * s.GW * s.Cg;
-  for_each_segment(s, [&](int64_t b, int64_t y, int64_t x0, int64_t n) {
-    thread_local std::vector<T> buf;
-    T* coef = scratch(buf, kTile * (2 * s.Cg + 2 * s.Cin + s.Cout + 1));
-    T* dcoef = coef + kTile * s.Cg;
-    T* in = dcoef + kTile * s.Cg;
-    T* gout = in + kTile * s.Cin;
-    T* gin = gout + kTile * s.Cout;
-    T* gguide = gin + kTile * s.Cin;
-    const int64_t p0 = y * s.W + x0;
-    load_rows(input + b * s.Cin * HW, s.Cin, HW, p0, n, in);
-    load_rows(grad_out + b * s.Cout * HW, s.Cout, HW, p0, n, gout);
-    slice_segment(s, grid_cl + b * grid_b, ty[y], tx.data() + x0, guide + b * HW + p0, n,
-                  grad_input ? coef : nullptr, grad_guide ? dcoef : nullptr);
-    if (grad_input) {
-      std::fill(gin, gin + kTile * s.Cin, T(0));
-      const T* a = coef;
-      const T* go = gout;
-      for (int64_t g = 0; g < s.groups; ++g) {
-        T* gv = gin + g * s.kin * kTile;
-        for (int64_t k = 0; k < s.kout; ++k, a += s.K * kTile, go += kTile)
-          for (int64_t i = 0; i < s.kin; ++i) row_fma(gv + i * kTile, a + i * kTile, go);
-      }
-      store_rows(gin, s.Cin, HW, p0, n, grad_input + b * s.Cin * HW);
-    }
-    if (grad_guide) {
-      std::fill(gguide, gguide + kTile, T(0));
-      const T* da = dcoef;
-      const T* go = gout;
-      for (int64_t g = 0; g < s.groups; ++g) {
-        const T* v = in + g * s.kin * kTile;
-        for (int64_t k = 0; k < s.kout; ++k, da += s.K * kTile, go += kTile) {
-          T d[kTile];
-          if (s.has_offset)
-            row_set(d, da + s.kin * kTile);
-          else
-            row_zero(d);
-          for (int64_t i = 0; i < s.kin; ++i) row_fma(d, da + i * kTile, v + i * kTile);
-          row_fma(gguide, d, go);
-        }
-      }
-      std::copy(gguide, gguide + n, grad_guide + b * HW + p0);
-    }
-  });
-}
-
-// Gradient of the grid, without races and in a fixed order. Rows are banded by their
-// lower y tap: band gy holds the rows whose taps are (gy, gy+1). One task per (b, band)
-// sums the band's pixels into two partial cell rows (gy and gy+1), first along x into a
-// row buffer, then weighted by each row's y taps. A final pass adds, for each cell row,
-// its own band's first partial and the band above's second. Each pixel is visited once.
-template <typename T>
-void backward_grid_kernel(const SliceShape& s, const T* guide, const T* input,
-                          const T* grad_out, T* grad_grid) {
-  const auto tx = axis_table<T>(s.W, s.GW), ty = axis_table<T>(s.H, s.GH);
-  const int64_t HW = s.H * s.W, cells = s.GH * s.GW;
-  const int64_t row_size = s.GD * s.GW * s.Cg;  // one cell row, layout [z][gx][c]
-  std::vector<std::vector<int64_t>> band_rows(s.GH);
-  for (int64_t y = 0; y < s.H; ++y) band_rows[ty[y].i0].push_back(y);
-  // partial[(b*GH + band)*2 + k]: band's contribution to cell row band + k.
-  std::vector<T> partial(s.B * s.GH * 2 * row_size, T(0));
-  at::parallel_for(0, s.B * s.GH, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> row(row_size), drows(kTile * s.Cg), dpix(kTile * s.Cg), in_t(kTile * s.Cin),
-        gout_t(kTile * s.Cout);
-    for (int64_t task = begin; task < end; ++task) {
-      const int64_t b = task / s.GH, band = task % s.GH;
-      const T* in_b = input + b * s.Cin * HW;
-      const T* gout_b = grad_out + b * s.Cout * HW;
-      T* part = partial.data() + task * 2 * row_size;
-      for (int64_t y : band_rows[band]) {
-        std::fill(row.begin(), row.end(), T(0));
-        for (int64_t x0 = 0; x0 < s.W; x0 += kTile) {
-          const int64_t n = std::min(kTile, s.W - x0), p0 = y * s.W + x0;
-          load_rows(in_b, s.Cin, HW, p0, n, in_t.data());
-          load_rows(gout_b, s.Cout, HW, p0, n, gout_t.data());
-          // dL/dcoef of these pixels: grad_out times the input (or 1 for the offset),
-          // built as channel rows, then turned pixel-major for the accumulation.
-          T* d = drows.data();
-          for (int64_t g = 0; g < s.groups; ++g)
-            for (int64_t k = 0; k < s.kout; ++k) {
-              const T* go = gout_t.data() + (g * s.kout + k) * kTile;
-              for (int64_t i = 0; i < s.kin; ++i, d += kTile) {
-                row_zero(d);
-                row_fma(d, go, in_t.data() + (g * s.kin + i) * kTile);
-              }
-              if (s.has_offset) {
-                row_set(d, go);
-                d += kTile;
-              }
-            }
-          pixels_from_rows(drows.data(), s.Cg, dpix.data());
-          for (int64_t j = 0; j < n; ++j) {
-            const Taps<T> tz = depth_taps<T>(guide[b * HW + p0 + j], s.GD, s.llt);
-            if (tz.w0 == T(0) && tz.w1 == T(0)) continue;  // no tap inside the grid
-            const T* dcoef = dpix.data() + j * s.Cg;
-            const Taps<T>& t = tx[x0 + j];
-            axpy(s.Cg, tz.w0 * t.w0, dcoef, row.data() + (tz.i0 * s.GW + t.i0) * s.Cg);
-            axpy(s.Cg, tz.w0 * t.w1, dcoef, row.data() + (tz.i0 * s.GW + t.i1) * s.Cg);
-            axpy(s.Cg, tz.w1 * t.w0, dcoef, row.data() + (tz.i1 * s.GW + t.i0) * s.Cg);
-            axpy(s.Cg, tz.w1 * t.w1, dcoef, row.data() + (tz.i1 * s.GW + t.i1) * s.Cg);
-          }
-        }
-        const Taps<T>& t = ty[y];
-        if (t.i1 == t.i0) {  // clamped at the top or bottom: both taps on this band's row
-          axpy(row_size, t.w0 + t.w1, row.data(), part);
-        } else {
-          axpy(row_size, t.w0, row.data(), part);
-          axpy(row_size, t.w1, row.data(), part + row_size);
-        }
-      }
-    }
-  });
-  at::parallel_for(0, s.B * cells, 1, [&](int64_t begin, int64_t end) {
-    for (int64_t cell = begin; cell < end; ++cell) {
-      const int64_t b = cell / cells, gy = (cell % cells) / s.GW, gx = cell % s.GW;
-      const T* own = partial.data() + ((b * s.GH + gy) * 2) * row_size;
-      const T* above = gy > 0 ? partial.data() + ((b * s.GH + gy - 1) * 2 + 1) * row_size : nullptr;
-      T* g_b = grad_grid + b * s.Cg * s.GD * cells + gy * s.GW + gx;
-      for (int64_t c = 0; c < s.Cg; ++c)
-        for (int64_t z = 0; z < s.GD; ++z) {
-          const int64_t k = (z * s.GW + gx) * s.Cg + c;
-          g_b[(c * s.GD + z) * cells] = above ? own[k] + above[k] : own[k];
-        }
-    }
-  });
+// The production choice, made once: the best instruction set this CPU runs.
+const std::string& best_isa() {
+  static const std::string isa = supported_isas().front();
+  return isa;
 }
 
 void check_cpu_dtype(const at::Tensor& t) {
-  TORCH_CHECK(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble,
-              "bilateral_slice: the native CPU kernel supports float32 and float64, got ",
-              t.scalar_type(), " (use backend='reference' or cast)");
+  TORCH_CHECK_TYPE(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble,
+                   "bilateral_slice: the native CPU kernel supports float32 and float64, got ",
+                   dtype_str(t.scalar_type()), " (use backend='reference' or cast)");
 }
 
-}  // namespace
+void check_isa(const std::string& isa) {
+  const auto isas = supported_isas();
+  TORCH_CHECK_VALUE(std::find(isas.begin(), isas.end(), isa) != isas.end(), "bilateral_slice: instruction set '",
+                    isa, "' is not one this CPU runs with this build (", c10::Join(", ", isas), ")");
+}
 
-at::Tensor forward_cpu(const at::Tensor& grid, const at::Tensor& guide, const at::Tensor& input,
-                       int64_t groups, bool has_offset, const std::string& mode) {
+at::Tensor forward_with(const at::Tensor& grid, const at::Tensor& guide, const at::Tensor& input, int64_t groups,
+                        bool has_offset, const std::string& mode, const std::string& isa) {
   const SliceShape s = make_shape(grid, guide, input, groups, has_offset, mode);
   check_cpu_dtype(input);
   auto out = at::empty({s.B, s.Cout, s.H, s.W}, input.options());
@@ -409,44 +126,72 @@ at::Tensor forward_cpu(const at::Tensor& grid, const at::Tensor& guide, const at
   const auto grid_cl = channel_last_grid(grid);
   const auto guide_c = guide.contiguous(), input_c = input.contiguous();
   AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "bilateral_slice_forward_cpu", [&] {
-    forward_kernel<scalar_t>(s, grid_cl.data_ptr<scalar_t>(), guide_c.data_ptr<scalar_t>(),
-                             input_c.data_ptr<scalar_t>(), out.data_ptr<scalar_t>());
+    kernels_for<scalar_t>(isa).forward(s, grid_cl.data_ptr<scalar_t>(), guide_c.data_ptr<scalar_t>(),
+                                       input_c.data_ptr<scalar_t>(), out.data_ptr<scalar_t>());
   });
   return out;
+}
+
+Grads backward_with(const at::Tensor& grad_output, const at::Tensor& grid, const at::Tensor& guide,
+                    const at::Tensor& input, int64_t groups, bool has_offset, const std::string& mode,
+                    std::array<bool, 3> output_mask, const std::string& isa) {
+  const SliceShape s = make_shape(grid, guide, input, groups, has_offset, mode);
+  check_cpu_dtype(input);
+  check_grad_output(grad_output, input, s);
+  auto [grad_grid, grad_guide, grad_input] = empty_grads(grid, guide, input, output_mask);
+  if (s.B == 0) return {grad_grid, grad_guide, grad_input};
+  const auto guide_c = guide.contiguous(), input_c = input.contiguous();
+  const auto gout_c = grad_output.to(input.scalar_type()).contiguous();
+  AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "bilateral_slice_backward_cpu", [&] {
+    const CpuKernels<scalar_t> k = kernels_for<scalar_t>(isa);
+    if (output_mask[1] || output_mask[2]) {
+      const auto grid_cl = channel_last_grid(grid);
+      k.backward_pixels(s, grid_cl.data_ptr<scalar_t>(), guide_c.data_ptr<scalar_t>(), input_c.data_ptr<scalar_t>(),
+                        gout_c.data_ptr<scalar_t>(), output_mask[2] ? grad_input.data_ptr<scalar_t>() : nullptr,
+                        output_mask[1] ? grad_guide.data_ptr<scalar_t>() : nullptr);
+    }
+    if (output_mask[0])
+      k.backward_grid(s, guide_c.data_ptr<scalar_t>(), input_c.data_ptr<scalar_t>(), gout_c.data_ptr<scalar_t>(),
+                      grad_grid.data_ptr<scalar_t>());
+  });
+  return {grad_grid, grad_guide, grad_input};
+}
+
+at::Tensor forward_isa(const at::Tensor& grid, const at::Tensor& guide, const at::Tensor& input, int64_t groups,
+                       bool has_offset, const std::string& mode, const std::string& isa) {
+  check_isa(isa);
+  return forward_with(grid, guide, input, groups, has_offset, mode, isa);
+}
+
+Grads backward_isa(const at::Tensor& grad_output, const at::Tensor& grid, const at::Tensor& guide,
+                   const at::Tensor& input, int64_t groups, bool has_offset, const std::string& mode,
+                   std::array<bool, 3> output_mask, const std::string& isa) {
+  check_isa(isa);
+  return backward_with(grad_output, grid, guide, input, groups, has_offset, mode, output_mask, isa);
+}
+
+}  // namespace
+
+at::Tensor forward_cpu(const at::Tensor& grid, const at::Tensor& guide, const at::Tensor& input,
+                       int64_t groups, bool has_offset, const std::string& mode) {
+  return forward_with(grid, guide, input, groups, has_offset, mode, best_isa());
 }
 
 Grads backward_cpu(const at::Tensor& grad_output, const at::Tensor& grid, const at::Tensor& guide,
                    const at::Tensor& input, int64_t groups, bool has_offset,
                    const std::string& mode, std::array<bool, 3> output_mask) {
-  const SliceShape s = make_shape(grid, guide, input, groups, has_offset, mode);
-  check_cpu_dtype(input);
-  check_grad_output(grad_output, input, s);
-  // Separate empty tensors for unrequested gradients: outputs must not alias.
-  auto grad_grid = at::empty(output_mask[0] ? grid.sizes() : at::IntArrayRef{0}, input.options());
-  auto grad_guide = at::empty(output_mask[1] ? guide.sizes() : at::IntArrayRef{0}, input.options());
-  auto grad_input = at::empty(output_mask[2] ? input.sizes() : at::IntArrayRef{0}, input.options());
-  if (s.B == 0) return {grad_grid, grad_guide, grad_input};
-  const auto guide_c = guide.contiguous(), input_c = input.contiguous();
-  const auto gout_c = grad_output.to(input.scalar_type()).contiguous();
-  AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "bilateral_slice_backward_cpu", [&] {
-    if (output_mask[1] || output_mask[2]) {
-      const auto grid_cl = channel_last_grid(grid);
-      backward_pixels_kernel<scalar_t>(
-          s, grid_cl.data_ptr<scalar_t>(), guide_c.data_ptr<scalar_t>(),
-          input_c.data_ptr<scalar_t>(), gout_c.data_ptr<scalar_t>(),
-          output_mask[2] ? grad_input.data_ptr<scalar_t>() : nullptr,
-          output_mask[1] ? grad_guide.data_ptr<scalar_t>() : nullptr);
-    }
-    if (output_mask[0])
-      backward_grid_kernel<scalar_t>(s, guide_c.data_ptr<scalar_t>(), input_c.data_ptr<scalar_t>(),
-                                     gout_c.data_ptr<scalar_t>(), grad_grid.data_ptr<scalar_t>());
-  });
-  return {grad_grid, grad_guide, grad_input};
+  return backward_with(grad_output, grid, guide, input, groups, has_offset, mode, output_mask, best_isa());
 }
 
 TORCH_LIBRARY_IMPL(bilateral_slice, CPU, m) {
   m.impl("forward", &forward_cpu);
   m.impl("backward", &backward_cpu);
+  m.impl("_forward_cpu_isa", &forward_isa);
+  m.impl("_backward_cpu_isa", &backward_isa);
+}
+
+TORCH_LIBRARY_IMPL(bilateral_slice, CompositeImplicitAutograd, m) {
+  m.impl("_cpu_isas", &supported_isas);
 }
 
 }  // namespace bilateral_slice
