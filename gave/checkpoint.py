@@ -1,81 +1,231 @@
-"""Loading the authors' released GAVE checkpoints (GAVE_3dmatch.pkl, GAVE_scannet.pkl).
+"""Checkpoints, the one home of their formats, and the models built from them.
 
-They are torch.save'd dicts: "model" holds a DataParallel state dict of the whole
-registration model ("module.encode.*" is the GAVE encoder), "cfg" a pickled yacs CfgNode.
-yacs need not be installed: classes that cannot be imported unpickle as plain stand-ins.
+- gave.train's checkpoints ("gave-train-1"): a dict of the model's state dict, the
+  optimiser's (absent in shared exports), the step and the TrainConfig as a dict; written
+  atomically, read with torch.load(weights_only=True), so that a file cannot run code.
+- The authors' released GAVE checkpoints (GAVE_3dmatch.pkl, GAVE_scannet.pkl): torch.save'd
+  dicts whose "model" holds a DataParallel state dict of the whole registration model
+  ("module.encode.*" is the GAVE encoder) and "cfg" a pickled yacs CfgNode. They are read by
+  a restricted unpickler that admits only what that format holds (tensors and their
+  storages, ordered dicts, the CfgNode as a plain dict), so yacs need not be installed and a
+  planted payload is refused by name, never run.
+
+Train, evaluate, compare and demo build their models and pick their device here.
 """
 
+import collections
+import dataclasses
+import glob
+import os
 import pickle
 
 import torch
 
+from .config import TrainConfig, train_config_from_dict
 from .encoder import GAVEEncoder
+from .models import build_encoder
+from .pipeline import Registration
 
-PREFIX = "module.encode."
+FORMAT = "gave-train-1"
+LAST = "last.pt"
+RELEASED_PREFIX = "module.encode."
 # Modules the released code builds but never uses in its forward pass.
-UNUSED = ("layer3.", "layer4.", "dlayer3.", "dlayer4.", "se1.", "se2.", "se3.", "se4.",
-          "outconv2.", "doutconv.", "dencoder.", "depthencoder.")
+RELEASED_UNUSED = ("layer3.", "layer4.", "dlayer3.", "dlayer4.", "se1.", "se2.", "se3.", "se4.",
+                   "outconv2.", "doutconv.", "dencoder.", "depthencoder.")
 
 
-class _StandIn(dict):
-    """Whatever a missing class (yacs' CfgNode) held, as a dict."""
+class CheckpointError(ValueError):
+    """A file that is not a checkpoint this code reads, or one that does not fit its model."""
+
+
+def pick_device(name, local_rank=0):
+    """torch.device for "auto" (CUDA when visible), "cpu", "cuda" (this process's GPU under
+    torchrun) or "cuda:N"."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        name = f"cuda:{local_rank}"
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"device {name!r} asked for, but no CUDA device is visible")
+    return device
+
+
+def build_model(config: TrainConfig):
+    encoder = build_encoder(config.model, config.fusion, config.n_grid, config.n_group, config.scales,
+                            config.backend)
+    return Registration(encoder)
+
+
+# --- gave.train's format
+
+def save_atomic(obj, path):
+    """torch.save to a temporary file in the same folder, flushed, then renamed over
+    `path`: a crash leaves either the old checkpoint or the new one, never half of one."""
+    tmp = f"{path}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def remove_stale_temporaries(folder):
+    """The temporaries that a process killed while saving left in `folder` (none of them
+    is a checkpoint: the rename never happened)."""
+    for tmp in glob.glob(os.path.join(glob.escape(folder), f"*.pt.tmp-*")):
+        os.remove(tmp)
+
+
+def training_checkpoint(model, optimiser, step, config):
+    return {"format": FORMAT, "model": model.state_dict(), "optimizer": optimiser.state_dict(), "step": step,
+            "config": dataclasses.asdict(config)}
+
+
+def load_checkpoint(path, map_location="cpu"):
+    """A gave.train checkpoint, read without running code from the file."""
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as e:
+        raise CheckpointError(f"{path} is not a gave.train checkpoint that loads safely: "
+                              f"{str(e).splitlines()[0][:300]}") from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a checkpoint written by gave.train (format {FORMAT})")
+    return ckpt
+
+
+def checkpoint_config(ckpt, source):
+    """The TrainConfig a checkpoint was trained with."""
+    try:
+        return train_config_from_dict(ckpt["config"], f"{source}'s config")
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{source}: its config does not load: {e}") from e
+
+
+def export_weights(checkpoint_path, path, dtype=torch.float16):
+    """A small copy of a training checkpoint for sharing: the model's weights in `dtype`
+    (float16 halves them), its config and step, no optimiser state. It loads like any
+    checkpoint (model_from_checkpoint, gave.evaluate); weights come back as float32."""
+    ckpt = load_checkpoint(checkpoint_path)
+    model = {k: v.to(dtype) if v.is_floating_point() else v for k, v in ckpt["model"].items()}
+    save_atomic({"format": FORMAT, "model": model, "step": ckpt["step"], "config": ckpt["config"]}, path)
+
+
+def model_from_checkpoint(path_or_checkpoint, backend=None, source=None):
+    """(Registration model with the checkpoint's weights, its TrainConfig), from a path
+    or an already loaded checkpoint dict."""
+    if isinstance(path_or_checkpoint, str):
+        source = source or path_or_checkpoint
+        ckpt = load_checkpoint(path_or_checkpoint)
+    else:
+        ckpt = path_or_checkpoint
+    config = checkpoint_config(ckpt, source or "the checkpoint")
+    if backend:
+        config.backend = backend
+    model = build_model(config)
+    model.load_state_dict(ckpt["model"])
+    return model, config
+
+
+# --- the authors' released format
+
+class _Cfg(dict):
+    """yacs' CfgNode, as a plain dict of what it held."""
 
     def __setstate__(self, state):
         if isinstance(state, dict):
             self.update(state)
 
-    def __reduce__(self):
-        return (dict, (dict(self),))
+
+# What a released checkpoint's pickle may name, and nothing else.
+_RELEASED_GLOBALS = {
+    ("collections", "OrderedDict"): collections.OrderedDict,
+    ("torch._utils", "_rebuild_tensor_v2"): torch._utils._rebuild_tensor_v2,
+    ("torch._utils", "_rebuild_parameter"): torch._utils._rebuild_parameter,
+    ("yacs.config", "CfgNode"): _Cfg,
+    **{("torch", name): getattr(torch, name) for name in (
+        "FloatStorage", "DoubleStorage", "HalfStorage", "BFloat16Storage", "LongStorage", "IntStorage",
+        "ShortStorage", "CharStorage", "ByteStorage", "BoolStorage")},
+}
 
 
-class _Unpickler(pickle.Unpickler):
+class _RestrictedUnpickler(pickle.Unpickler):
     def find_class(self, module, name):
         try:
-            return super().find_class(module, name)
-        except (ImportError, AttributeError):
-            return _StandIn
+            return _RELEASED_GLOBALS[(module, name)]
+        except KeyError:
+            raise pickle.UnpicklingError(
+                f"refusing to load {module}.{name}: a released GAVE checkpoint holds only tensors, dicts and "
+                f"its yacs config, so this file is not one (it may run code when unpickled)") from None
 
 
-class _PickleModule:
+class _RestrictedPickle:
     """What torch.load(pickle_module=...) needs: Unpickler and load."""
 
-    Unpickler = _Unpickler
+    Unpickler = _RestrictedUnpickler
 
     @staticmethod
     def load(f, **kwargs):
-        return _Unpickler(f, **kwargs).load()
+        return _RestrictedUnpickler(f, **kwargs).load()
 
 
-def read_checkpoint(path):
-    """The checkpoint's dict, without importing yacs."""
-    return torch.load(path, map_location="cpu", pickle_module=_PickleModule, weights_only=False)
+def read_released(path):
+    """A released GAVE checkpoint's dict, through the restricted unpickler."""
+    try:
+        return torch.load(path, map_location="cpu", pickle_module=_RestrictedPickle, weights_only=False)
+    except FileNotFoundError:
+        raise
+    except pickle.UnpicklingError as e:
+        raise CheckpointError(f"{path}: {e}") from e
+    except Exception as e:
+        raise CheckpointError(f"{path} is not a released GAVE checkpoint: {str(e).splitlines()[0][:300]}") from e
 
 
-def encoder_state_dict(state):
+def released_encoder_state(state):
     """The encoder's entries of a released model state dict, prefix removed, unused
     modules dropped."""
     out = {}
     for key, value in state.items():
-        if not key.startswith(PREFIX):
+        if not key.startswith(RELEASED_PREFIX):
             continue
-        name = key[len(PREFIX):]
-        if not name.startswith(UNUSED):
+        name = key[len(RELEASED_PREFIX):]
+        if not name.startswith(RELEASED_UNUSED):
             out[name] = value
     if not out:
-        raise ValueError(f"no '{PREFIX}*' entries in the checkpoint: not a released GAVE model")
+        raise CheckpointError(f"no '{RELEASED_PREFIX}*' entries in the checkpoint: not a released GAVE model")
     return out
 
 
 def load_released_encoder(path_or_checkpoint, backend="auto"):
     """A GAVEEncoder (released defaults) with the weights of a released checkpoint; a
     missing or misshapen weight is an error naming it."""
-    ckpt = read_checkpoint(path_or_checkpoint) if isinstance(path_or_checkpoint, str) else path_or_checkpoint
+    ckpt = read_released(path_or_checkpoint) if isinstance(path_or_checkpoint, str) else path_or_checkpoint
     if not isinstance(ckpt, dict) or "model" not in ckpt:
-        raise ValueError("a released GAVE checkpoint is a dict with a 'model' state dict")
+        raise CheckpointError("a released GAVE checkpoint is a dict with a 'model' state dict")
     encoder = GAVEEncoder(backend=backend)
-    state = encoder_state_dict(ckpt["model"])
-    missing, unexpected = encoder.load_state_dict(state, strict=False)
+    missing, unexpected = encoder.load_state_dict(released_encoder_state(ckpt["model"]), strict=False)
     if missing or unexpected:
-        raise ValueError(f"checkpoint does not fit the GAVE encoder: missing {missing}, "
-                         f"unexpected {unexpected}")
+        raise CheckpointError(f"checkpoint does not fit the GAVE encoder: missing {missing}, unexpected {unexpected}")
     return encoder
+
+
+def load_model(path, backend="auto"):
+    """A Registration model from a gave.train checkpoint or a released GAVE .pkl, read
+    without running code from the file either way."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no checkpoint file {path}")
+    try:
+        return model_from_checkpoint(path, backend or None)[0]
+    except CheckpointError as ours:
+        try:
+            released = read_released(path)
+        except CheckpointError as theirs:
+            raise CheckpointError(f"{path} is neither a gave.train checkpoint ({ours}) nor a released GAVE "
+                                  f"checkpoint ({theirs})") from None
+    return Registration(load_released_encoder(released, backend=backend))

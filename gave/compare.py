@@ -1,10 +1,12 @@
 """The paper's central comparison in miniature: python -m gave.compare
 
-GAVE (fusion "llt") against UR&R (RGB), UR&R (RGB-D, "concat") and the "none" and
-"affine" ablations, each trained unsupervised with the same budget and seeds, evaluated
-by the same code (boosted alignment) on held-out pairs of each dataset, with SIFT +
-RANSAC and the identity pose as rows. Writes per-run records, mean and spread over
-seeds (Markdown + JSON) and CDF plots of rotation and translation errors into --out."""
+GAVE (fusion "llt") against the paper's baselines UR&R (RGB) and UR&R (RGB-D) (UR&R's
+encoder on RGB and on RGB-D, gave.urr), and the fusion ablations "concat" (GAVE's encoder
+on RGB-D concatenated at the input), "none" and "affine", each trained unsupervised with
+the same budget and seeds, evaluated by the same code (boosted alignment) on held-out
+pairs of each dataset, with SIFT + RANSAC and the identity pose as rows. Writes per-run
+records, mean and spread over seeds (Markdown + JSON) and CDF plots of rotation and
+translation errors into --out."""
 
 import argparse
 import dataclasses
@@ -17,45 +19,39 @@ import numpy as np
 import torch
 
 from . import evaluate
-from .config import TrainConfig
-from .data import SHARED_7SCENES, InMemory, build_dataset
-from .train import LAST, pick_device, train, training_set
+from .checkpoint import LAST, load_model, pick_device
+from .config import DataConfig, TrainConfig, whole_number
+from .data import InMemory, build_dataset
+from .train import train, training_set
 
 # key -> (row name, model, fusion)
 METHODS = {"gave": ("GAVE", "gave", "llt"), "urr-rgb": ("UR&R (RGB)", "urr-rgb", "llt"),
-           "urr-rgbd": ("UR&R (RGB-D, concat)", "gave", "concat"), "none": ("GAVE, fusion none", "gave", "none"),
-           "affine": ("GAVE, fusion affine", "gave", "affine")}
+           "urr-rgbd": ("UR&R (RGB-D)", "urr-rgbd", "llt"), "gave-concat": ("GAVE, fusion concat", "gave", "concat"),
+           "none": ("GAVE, fusion none", "gave", "none"), "affine": ("GAVE, fusion affine", "gave", "affine")}
+DEFAULT_METHODS = ("gave", "urr-rgb", "urr-rgbd", "gave-concat", "none", "affine")
 DATASETS = {
-    # name -> (training dataset kwargs, held-out dataset kwargs)
-    "synthetic": (dict(name="synthetic", split="train", scenes=64, pairs_per_scene=8),
-                  dict(name="synthetic", split="test", scenes=16, pairs_per_scene=4)),
-    "7scenes": (dict(name="3dmatch", root=SHARED_7SCENES, frames="0:0.7"),
-                dict(name="3dmatch", root=SHARED_7SCENES, frames="0.7:1")),
+    # name -> (training pairs, held-out pairs); the 7-Scenes root comes from --7scenes-root
+    "synthetic": (DataConfig(dataset="synthetic", split="train", scenes=64, pairs_per_scene=8),
+                  DataConfig(dataset="synthetic", split="test", scenes=16, pairs_per_scene=4)),
+    "7scenes": (DataConfig(dataset="3dmatch", frames="0:0.7"), DataConfig(dataset="3dmatch", frames="0.7:1")),
 }
 KEYS = ("rotation_mean", "rotation_median", "rotation_acc@5", "rotation_acc@10", "translation_mean",
         "translation_median", "translation_acc@5", "translation_acc@10", "chamfer_mean", "chamfer_median",
         "feature_match_recall", "correspondence_acc@4px")
 
 
-def dataset_kwargs(dataset, args):
-    """(training, held-out) dataset kwargs, with the 7-Scenes root from --7scenes-root."""
-    train_kw, test_kw = (dict(kw) for kw in DATASETS[dataset])
-    for kw in (train_kw, test_kw):
-        if "root" in kw:
-            kw["root"] = args.root_7scenes
-    return train_kw, test_kw
+def data_configs(dataset, args):
+    """(training, held-out) DataConfig of a dataset at the run's size and roots."""
+    root = args.root_7scenes if dataset == "7scenes" else None
+    return tuple(dataclasses.replace(d, size=args.size, root=root) for d in DATASETS[dataset])
 
 
 def train_config(dataset, method, seed, args, device):
     _, model, fusion = METHODS[method]
-    train_kw, _ = dataset_kwargs(dataset, args)
     out = os.path.join(args.runs, dataset, method, f"seed{seed}")
-    return TrainConfig(model=model, fusion=fusion, dataset=train_kw["name"], root=train_kw.get("root"),
-                       split=train_kw.get("split", "train"), frames=train_kw.get("frames", "0:1"),
-                       scenes=train_kw.get("scenes", 64), pairs_per_scene=train_kw.get("pairs_per_scene", 8),
-                       size=args.size, batch_size=args.batch_size, steps=args.steps, seed=seed,
-                       device=str(device), amp=args.amp, out=out, log_every=10, checkpoint_every=args.steps,
-                       workers=args.workers, cache=True)
+    return TrainConfig(model=model, fusion=fusion, data=data_configs(dataset, args)[0], batch_size=args.batch_size,
+                       steps=args.steps, seed=seed, device=str(device), amp=args.amp, out=out, log_every=10,
+                       checkpoint_every=args.steps, workers=args.workers, cache=True, overwrite=args.overwrite)
 
 
 def run_one(dataset, method, seed, args, device, pairs=None):
@@ -72,9 +68,7 @@ def run_one(dataset, method, seed, args, device, pairs=None):
 
 
 def held_out(dataset, args):
-    _, kw = dataset_kwargs(dataset, args)
-    name = kw.pop("name")
-    data = build_dataset(name, size=args.size, seed=0, **kw)
+    data = build_dataset(data_configs(dataset, args)[1], seed=0)
     if args.limit:
         data = torch.utils.data.Subset(data, range(min(args.limit, len(data))))
     return InMemory(data, args.workers, progress=not args.quiet, desc=f"{dataset}: held-out pairs")
@@ -100,7 +94,7 @@ def ordering(table):
     """Is the paper's ordering (GAVE < UR&R RGB-D < UR&R RGB in mean rotation error) seen?"""
     verdict = {}
     for dataset, rows in table.items():
-        names = ("GAVE", "UR&R (RGB-D, concat)", "UR&R (RGB)")
+        names = ("GAVE", "UR&R (RGB-D)", "UR&R (RGB)")
         if not all(n in rows for n in names):
             continue
         errs = [rows[n]["rotation_mean"]["mean"] for n in names]
@@ -163,26 +157,30 @@ def plot_cdfs(per_pair, path):
 def _parser():
     p = argparse.ArgumentParser(prog="python -m gave.compare", description=__doc__.split("\n\n")[0])
     p.add_argument("--datasets", default="synthetic,7scenes", help=f"from {list(DATASETS)}")
-    p.add_argument("--methods", default=",".join(METHODS), help=f"from {list(METHODS)}")
+    p.add_argument("--methods", default=",".join(DEFAULT_METHODS), help=f"from {list(METHODS)}")
     p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--steps", type=int, default=300)
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--size", type=int, default=128)
+    p.add_argument("--steps", type=whole_number(1), default=300)
+    p.add_argument("--batch-size", type=whole_number(1), default=8)
+    p.add_argument("--size", type=whole_number(16), default=128)
     p.add_argument("--device", default="auto")
     p.add_argument("--amp", action="store_true")
     p.add_argument("--runs", default="runs/compare", help="checkpoints and training logs")
     p.add_argument("--out", default="results/comparison", help="tables, JSON and plots")
-    p.add_argument("--7scenes-root", dest="root_7scenes", default=SHARED_7SCENES,
-                   help="the 7-Scenes sequence in the 3DMatch layout")
-    p.add_argument("--limit", type=int, default=None, help="evaluate the first N held-out pairs only")
-    p.add_argument("--workers", type=int, default=0, help="data-loading processes (pairs are loaded once)")
+    p.add_argument("--7scenes-root", dest="root_7scenes", default="../shared/data/7scenes-redkitchen",
+                   help="the 7-Scenes sequence in the 3DMatch layout (default: the shared data beside a clone)")
+    p.add_argument("--overwrite", action="store_true", help="train again where --runs holds runs of this plan")
+    p.add_argument("--limit", type=whole_number(1), default=None, help="evaluate the first N held-out pairs only")
+    p.add_argument("--workers", type=whole_number(0), default=0, help="data-loading processes (pairs are loaded once)")
     p.add_argument("--quiet", action="store_true", help="no per-run progress bars")
     return p
 
 
 def run(argv=None):
     """The command line's work; returns (table, ordering verdict)."""
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.size % 8:
+        parser.error(f"argument --size: must be a multiple of 8, got {args.size}")
     datasets = [d for d in args.datasets.split(",") if d]
     methods = [m for m in args.methods.split(",") if m]
     bad = [d for d in datasets if d not in DATASETS] + [m for m in methods if m not in METHODS]
@@ -191,7 +189,10 @@ def run(argv=None):
     if "7scenes" in datasets and not os.path.isdir(args.root_7scenes):
         raise SystemExit(f"7scenes: the sequence is not at {args.root_7scenes}; pass --7scenes-root "
                          "or --datasets synthetic")
-    seeds = [int(s) for s in args.seeds.split(",")]
+    try:
+        seeds = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        parser.error(f"argument --seeds: expected whole numbers separated by commas, got {args.seeds!r}")
     device = pick_device(args.device)
     os.makedirs(args.out, exist_ok=True)
     records, per_pair = [], {}
@@ -209,8 +210,8 @@ def run(argv=None):
                     pairs[seed] = training_set(train_config(dataset, method, seed, args, device),
                                                progress=not args.quiet)
                 rec = run_one(dataset, method, seed, args, device, pairs[seed])
-                model = evaluate.load_model(rec["checkpoint"]).to(device)
-                res = evaluate.evaluate({"m": evaluate.ModelMethod(model, True, seed)}, test, device,
+                model = load_model(rec["checkpoint"]).to(device)
+                res = evaluate.evaluate({"m": evaluate.ModelMethod(model, "boost", seed)}, test, device,
                                         progress=False, per_pair=True)["m"]
                 for k in pooled:
                     pooled[k] += res["per_pair"][k]

@@ -1,116 +1,285 @@
-"""Training configuration: the paper's defaults, a YAML or TOML file on top, command-line
-flags on top of that."""
+"""Run configuration: the data options (DataConfig, shared by training, evaluation and the
+comparison) and the training options (TrainConfig, which holds a DataConfig): the paper's
+defaults, a YAML or TOML file on top, command-line flags on top of that. Every option is
+checked where it is read (its type and valid range), for flags and files alike."""
 
 import argparse
 import dataclasses
+import math
 import os
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Optional
+
+
+def _option(default, help=None, low=None, high=None, choices=None, check=None):
+    """A field with what the command line and files need to know of it: its valid range
+    (low and high inclusive), its choices, or a check(value) that returns an error or None."""
+    return field(default=default, metadata={"help": help, "low": low, "high": high, "choices": choices,
+                                            "check": check})
+
+
+def _check_frames(text):
+    try:
+        start, stop = (float(x) for x in text.split(":"))
+    except ValueError:
+        return "expected START:STOP fractions such as 0:0.7"
+    if not 0 <= start < stop <= 1:
+        return f"expected 0 <= START < STOP <= 1, got {text}"
+    return None
+
+
+def parse_intrinsics(text):
+    """'fx,fy,cx,cy' -> four positive finite floats (cx, cy may be any finite number)."""
+    try:
+        values = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4 or not all(math.isfinite(v) for v in values) or min(values[:2]) <= 0:
+        raise ValueError(f"expected fx,fy,cx,cy (four finite numbers, fx and fy positive), got {text!r}")
+    return values
+
+
+def _check_intrinsics(text):
+    try:
+        parse_intrinsics(text)
+    except ValueError as e:
+        return str(e)
+    return None
+
+
+DATASETS = ("synthetic", "scannet", "3dmatch", "tum")
+
+
+@dataclass
+class DataConfig:
+    """Which RGB-D pairs: the one set of data options, passed whole to build_dataset."""
+
+    dataset: str = _option("synthetic", "synthetic | scannet | 3dmatch | tum", choices=DATASETS)
+    root: Optional[str] = _option(None, "the dataset's folder (all but synthetic)")
+    split: str = _option("train", "synthetic: train | test; scannet: train | valid | test | all")
+    frames: str = _option("0:1", "fraction range of each sequence's frames, e.g. 0:0.7", check=_check_frames)
+    spacing: int = _option(20, "frames between the two views of a pair", low=1)
+    size: int = _option(128, "square image size, a multiple of 8", low=16, check=lambda v: None if v % 8 == 0
+                        else f"must be a multiple of 8, got {v}")
+    scenes: int = _option(64, "synthetic: scenes", low=1)
+    pairs_per_scene: int = _option(8, "synthetic: pairs a scene", low=1)
+    intrinsics: Optional[str] = _option(None, "fx,fy,cx,cy of a TUM sequence whose folder name names no camera",
+                                        check=_check_intrinsics)
+    skip_invalid: bool = _option(False, "skip pairs without enough valid depth (counted) instead of stopping")
 
 
 @dataclass
 class TrainConfig:
     # model
-    model: str = "gave"  # gave | urr-rgb | urr-rgbd
-    fusion: str = "llt"  # GAVE's fusion strategy (gave.encoder.FUSIONS)
-    n_grid: int = 3
-    n_group: int = 16
-    scales: int = 2
-    backend: str = "auto"  # bilateral_slice backend of the LLT layers
-    supervised: bool = False  # ground-truth pose loss instead of UR&R's losses
+    model: str = _option("gave", "gave | urr-rgb | urr-rgbd (UR&R's RGB and RGB-D encoders)",
+                         choices=("gave", "urr-rgb", "urr-rgbd"))
+    fusion: str = _option("llt", "GAVE's fusion strategy", choices=("llt", "llt_no_guidance", "affine", "concat",
+                                                                    "none", "mhca"))
+    n_grid: int = _option(3, "GAVE: depth bins of the bilateral grids", low=1)
+    n_group: int = _option(16, "GAVE: channel groups of the LLT layers (divides 64)", low=1,
+                           check=lambda v: None if 64 % v == 0 else f"must divide 64, got {v}")
+    scales: int = _option(2, "GAVE: scales of LLT fusion", low=1, high=3)
+    backend: str = _option("auto", "bilateral_slice backend of the LLT layers",
+                           choices=("auto", "native", "warp", "reference"))
+    supervised: bool = _option(False, "ground-truth pose loss instead of UR&R's losses")
     # data
-    dataset: str = "synthetic"  # synthetic | scannet | 3dmatch | tum
-    root: Optional[str] = None
-    split: str = "train"
-    frames: str = "0:1"  # fraction range of each sequence's frames
-    spacing: int = 20
-    size: int = 128
-    scenes: int = 64  # synthetic only
-    pairs_per_scene: int = 8  # synthetic only
-    workers: int = 0  # data-loading processes
-    cache: bool = False  # load every pair once into memory (with `workers` processes)
+    data: DataConfig = field(default_factory=DataConfig)
+    workers: int = _option(0, "data-loading processes", low=0)
+    cache: bool = _option(False, "load every pair once into memory (with --workers processes)")
     # optimisation (the paper's: Adam, lr 1e-4, eps 1e-4, weight decay 1e-6, batch 8)
-    batch_size: int = 8  # per process
-    steps: int = 1000
-    lr: float = 1e-4
-    eps: float = 1e-4
-    weight_decay: float = 1e-6
-    seed: int = 0
-    device: str = "auto"  # auto | cpu | cuda | cuda:N
-    amp: bool = False  # bfloat16 autocast of the encoder, CUDA only
+    batch_size: int = _option(8, "pairs a step, per process", low=1)
+    steps: int = _option(1000, "steps in all (on resume: the total to reach)", low=1)
+    lr: float = _option(1e-4, "Adam's learning rate", check=lambda v: None if v > 0 else "must be > 0")
+    eps: float = _option(1e-4, "Adam's eps", check=lambda v: None if v > 0 else "must be > 0")
+    weight_decay: float = _option(1e-6, "Adam's weight decay", low=0.0)
+    seed: int = _option(0, "initial weights, synthetic scenes, data order and the alignment's subsets", low=0)
+    device: str = _option("auto", "auto | cpu | cuda | cuda:N")
+    amp: bool = _option(False, "bfloat16 autocast of the encoder (CUDA)")
     # output
-    out: str = "runs/gave"
-    log_every: int = 10
-    checkpoint_every: int = 100
-    resume: bool = False
+    out: str = _option("runs/gave", "the run's folder: checkpoint, logs")
+    log_every: int = _option(10, "steps between log rows", low=1)
+    checkpoint_every: int = _option(100, "steps between checkpoints", low=1)
+    resume: bool = _option(False, "continue the run in --out where it stopped")
+    overwrite: bool = _option(False, "start again in an --out that holds a run (its checkpoint and logs go)")
 
 
-def _read_file(path):
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"config file not found: {path}")
-    if path.endswith(".toml"):
-        import tomllib
+# What a resumed run may change: how far it goes and how it reports, not what it trains.
+RESUMABLE = ("steps", "workers", "cache", "device", "log_every", "checkpoint_every", "resume", "backend")
 
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    elif path.endswith((".yaml", ".yml")):
-        import yaml
 
-        with open(path, encoding="utf-8") as f:
-            data = yaml.safe_load(f) or {}
-    else:
-        raise ValueError(f"config file must be .yaml, .yml or .toml, got {path}")
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a mapping of option names to values")
-    return data
+def check_value(f, value):
+    """None when value suits field f, else what is wrong (type, range, choices)."""
+    meta, default = f.metadata, f.default
+    if value is None:
+        return None if default is None else "must be given"
+    kind = type(default) if default is not None and default is not dataclasses.MISSING else str
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+        return f"must be {kind.__name__}, got {value!r}"
+    if kind is float and not math.isfinite(value):
+        return f"must be finite, got {value!r}"
+    if meta.get("low") is not None and value < meta["low"]:
+        return f"must be >= {meta['low']}, got {value!r}"
+    if meta.get("high") is not None and value > meta["high"]:
+        return f"must be <= {meta['high']}, got {value!r}"
+    if meta.get("choices") and value not in meta["choices"]:
+        return f"must be one of {list(meta['choices'])}, got {value!r}"
+    return meta["check"](value) if meta.get("check") else None
+
+
+def _option_fields(cls):
+    return [f for f in fields(cls) if f.name != "data"]
+
+
+class ConfigError(ValueError):
+    """An option (flag, file entry or checkpoint value) that cannot be used; the message
+    names it and what is expected."""
 
 
 def merge(config, values, source):
-    """A copy of config with `values` applied; unknown names and wrong types are errors."""
-    known = {f.name: f for f in fields(config)}
-    out = dataclasses.replace(config)
+    """A copy of config (TrainConfig or DataConfig) with `values` applied: names flat, or
+    nested under "data"; unknown names, wrong types and values out of range are errors."""
+    nested = isinstance(config, TrainConfig)
+    out = dataclasses.replace(config, data=dataclasses.replace(config.data)) if nested else dataclasses.replace(config)
+    own = {f.name: f for f in _option_fields(type(config))}
+    data = {f.name: f for f in fields(DataConfig)}
     for name, value in values.items():
         key = name.replace("-", "_")
-        if key not in known:
-            raise ValueError(f"{source}: unknown option {name!r}; known: {sorted(known)}")
-        default = getattr(TrainConfig, key) if hasattr(TrainConfig, key) else None
-        if value is not None and default is not None and not isinstance(value, type(default)):
-            if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
-                value = float(value)
-            else:
-                raise ValueError(f"{source}: option {name!r} must be {type(default).__name__}, "
-                                 f"got {value!r}")
-        setattr(out, key, value)
+        if nested and key == "data" and isinstance(value, dict):
+            out.data = merge(out.data, value, source)
+            continue
+        if key in own:
+            target, f = out, own[key]
+        elif nested and key in data:
+            target, f = out.data, data[key]
+        else:
+            raise ConfigError(f"{source}: unknown option {name!r}; known: {sorted(set(own) | set(data))}")
+        problem = check_value(f, value)
+        if problem:
+            raise ConfigError(f"{source}: option {name!r} {problem}")
+        if isinstance(f.default, float) and isinstance(value, int):
+            value = float(value)
+        setattr(target, key, value)
     return out
 
 
-def _flag_type(f):
-    default = f.default
-    if isinstance(default, bool):
-        return None
-    if isinstance(default, int):
-        return int
-    if isinstance(default, float):
-        return float
-    return str
+def read_file(path):
+    if not os.path.isfile(path):
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        if path.endswith(".toml"):
+            import tomllib
 
+            with open(path, "rb") as f:
+                data = tomllib.load(f)
+        elif path.endswith((".yaml", ".yml")):
+            import yaml
 
-def add_arguments(parser):
-    parser.add_argument("--config", help="YAML or TOML file of options (flags override it)")
-    for f in fields(TrainConfig):
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(f.default, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None,
-                                help=f"(default {f.default})")
+            with open(path, encoding="utf-8") as f:
+                data = yaml.safe_load(f) or {}
         else:
-            parser.add_argument(flag, type=_flag_type(f), default=None, help=f"(default {f.default})")
+            raise ConfigError(f"config file must be .yaml, .yml or .toml, got {path}")
+    except (OSError, ValueError) as e:
+        if isinstance(e, ConfigError):
+            raise
+        raise ConfigError(f"{path}: cannot read it: {e}") from e
+    except Exception as e:  # yaml's own errors
+        raise ConfigError(f"{path}: cannot read it: {e}") from e
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of option names to values")
+    return data
+
+
+def _flag_type(f):
+    """An argparse type that checks the field's range, so that a bad flag is an argparse
+    error (exit status 2) naming the flag and its valid values."""
+    default = f.default
+
+    def parse(text):
+        kind = int if isinstance(default, int) else float if isinstance(default, float) else str
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {kind.__name__}, got {text!r}") from None
+        problem = check_value(f, value)
+        if problem:
+            raise argparse.ArgumentTypeError(problem)
+        return value
+
+    return parse
+
+
+def whole_number(low):
+    """An argparse type: a whole number >= low (an argparse error naming the flag otherwise)."""
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < low:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {low}, got {text!r}")
+        return value
+    return parse
+
+
+def add_options(parser, cls, defaults=None, skip=()):
+    """A flag for each of cls's options (TrainConfig or DataConfig), with its help and
+    the default of `defaults` (an instance) where given."""
+    for f in _option_fields(cls):
+        if f.name in skip:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        default = getattr(defaults, f.name) if defaults is not None else f.default
+        text = f"{f.metadata.get('help') or ''} (default {default})".strip()
+        if isinstance(f.default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=text)
+        else:
+            parser.add_argument(flag, type=_flag_type(f), default=None, help=text)
     return parser
 
 
-def from_args(args):
-    """Defaults, then --config's file, then the flags that were given."""
-    config = TrainConfig()
-    if args.config:
-        config = merge(config, _read_file(args.config), args.config)
-    given = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name) is not None}
-    return merge(config, given, "command line")
+def add_arguments(parser):
+    """The training command line: --config and every TrainConfig and DataConfig option."""
+    parser.add_argument("--config", help="YAML or TOML file of options (flags override it)")
+    add_options(parser, TrainConfig)
+    add_options(parser, DataConfig)
+    return parser
+
+
+def given_options(args, cls):
+    return {f.name: getattr(args, f.name) for f in _option_fields(cls)
+            if getattr(args, f.name, None) is not None}
+
+
+def from_args(args, parser=None):
+    """Defaults, then --config's file, then the flags that were given. With a parser, a
+    bad file or value is its error (exit status 2, no traceback)."""
+    try:
+        config = TrainConfig()
+        if args.config:
+            config = merge(config, read_file(args.config), args.config)
+        given = dict(given_options(args, TrainConfig), **given_options(args, DataConfig))
+        return merge(config, given, "command line")
+    except ConfigError as e:
+        if parser is None:
+            raise
+        parser.error(str(e))
+
+
+def data_from_args(args, defaults, parser=None):
+    """The DataConfig of a command line made with add_options(parser, DataConfig, defaults)."""
+    try:
+        return merge(defaults, given_options(args, DataConfig), "command line")
+    except ConfigError as e:
+        if parser is None:
+            raise
+        parser.error(str(e))
+
+
+def train_config_from_dict(values, source):
+    """A TrainConfig from a checkpoint's saved config: nested (this format) or flat (the
+    data options beside the others, as checkpoints before DataConfig hold them)."""
+    values = dict(values)
+    values.pop("boost_alignment", None)
+    return merge(TrainConfig(), values, source)

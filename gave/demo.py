@@ -10,43 +10,62 @@ import os
 import sys
 
 from . import evaluate
-from .config import TrainConfig
-from .train import LAST, train
+from .checkpoint import LAST, pick_device
+from .config import DataConfig, TrainConfig, whole_number
+from .train import train
 
-# A small GAVE trained on the real 7-Scenes frames (results/comparison-cpu-64px/README.md).
+# A small GAVE trained on the real 7-Scenes frames (results/comparison-cpu-64px/README.md),
+# committed in the repository: found beside a clone, not in an installed wheel.
 PRETRAINED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results",
                           "comparison-cpu-64px", "gave_7scenes_seed0_fp16.pt")
+PRETRAINED_ROW = "GAVE (committed, trained on 7-Scenes)"
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m gave.demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="runs/demo", help="checkpoint, logs and result tables go here")
-    p.add_argument("--steps", type=int, default=150)
-    p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--size", type=int, default=64, help="square image size (divisible by 8)")
-    p.add_argument("--scenes", type=int, default=24, help="synthetic training scenes")
-    p.add_argument("--eval-scenes", type=int, default=12, help="held-out synthetic scenes")
+    p.add_argument("--steps", type=whole_number(1), default=150)
+    p.add_argument("--batch-size", type=whole_number(1), default=4)
+    p.add_argument("--size", type=whole_number(16), default=64, help="square image size (a multiple of 8)")
+    p.add_argument("--scenes", type=whole_number(1), default=24, help="synthetic training scenes")
+    p.add_argument("--eval-scenes", type=whole_number(1), default=12, help="held-out synthetic scenes")
     p.add_argument("--device", default="auto")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--pretrained", default=PRETRAINED if os.path.isfile(PRETRAINED) else "",
-                   help="also evaluate this checkpoint ('' for none; default: the committed 7-Scenes GAVE)")
+    p.add_argument("--seed", type=whole_number(0), default=0)
+    p.add_argument("--pretrained", default=PRETRAINED,
+                   help="also evaluate this checkpoint ('' for none; default: the committed 7-Scenes GAVE of a clone)")
+    p.add_argument("--overwrite", action="store_true", help="train again where --out holds an earlier demo")
     args = p.parse_args(argv)
+    if args.size % 8:
+        p.error(f"argument --size: must be a multiple of 8, got {args.size}")
     run = os.path.join(args.out, "train")
-    config = TrainConfig(model="gave", fusion="llt", dataset="synthetic", size=args.size,
-                         scenes=args.scenes, pairs_per_scene=8, batch_size=args.batch_size,
-                         steps=args.steps, device=args.device, seed=args.seed, out=run,
-                         log_every=10, checkpoint_every=50)
+    if args.pretrained and not os.path.isfile(args.pretrained):
+        if args.pretrained != PRETRAINED:
+            p.error(f"--pretrained: no file {args.pretrained}")
+        print(f"[demo] the row '{PRETRAINED_ROW}' needs a clone of the repository: {PRETRAINED} is not beside "
+              f"this installation (pass --pretrained PATH to evaluate another checkpoint)", file=sys.stderr)
+        args.pretrained = ""
+    config = TrainConfig(model="gave", fusion="llt", data=DataConfig(dataset="synthetic", size=args.size,
+                                                                      scenes=args.scenes, pairs_per_scene=8),
+                         batch_size=args.batch_size, steps=args.steps, device=args.device, seed=args.seed, out=run,
+                         log_every=10, checkpoint_every=50, overwrite=args.overwrite)
     print(f"[demo] 1/2 training GAVE (unsupervised) for {args.steps} steps on synthetic RGB-D pairs "
           f"({args.size}x{args.size}, batch {args.batch_size})", file=sys.stderr)
-    train(config)
+    try:
+        train(config)
+    except FileExistsError as e:
+        p.error(f"{e} (the demo: --overwrite)")
     print("[demo] 2/2 evaluating on held-out synthetic scenes against identity and SIFT + RANSAC",
           file=sys.stderr)
     results_dir = os.path.join(args.out, "eval")
-    pretrained = ["--checkpoint", f"GAVE (committed, trained on 7-Scenes)={args.pretrained}"] if args.pretrained else []
-    evaluate.run(["--checkpoint", f"GAVE={os.path.join(run, LAST)}", *pretrained, "--baselines", "identity,sift",
-                   "--dataset", "synthetic", "--split", "test", "--size", str(args.size),
-                   "--scenes", str(args.eval_scenes), "--pairs-per-scene", "4", "--device", args.device,
-                   "--seed", str(args.seed), "--out", results_dir])
+    checkpoints = {"GAVE": os.path.join(run, LAST)}
+    if args.pretrained:
+        checkpoints[PRETRAINED_ROW] = args.pretrained
+    device = pick_device(args.device)
+    data = DataConfig(dataset="synthetic", split="test", size=args.size, scenes=args.eval_scenes, pairs_per_scene=4)
+    methods = evaluate.methods_for(checkpoints, ["identity", "sift"], device, "boost", seed=args.seed)
+    evaluate.evaluate_and_write(methods, data, device, results_dir,
+                                f"Evaluation on synthetic (test, {{pairs}} pairs, {args.size}x{args.size}, "
+                                f"boost alignment)", seed=args.seed)
     print(f"[demo] checkpoint: {os.path.join(run, LAST)}\n[demo] logs: {os.path.join(run, 'log.csv')} "
           f"and {os.path.join(run, 'tensorboard')}\n[demo] tables: {results_dir}/results.md, .json, .csv",
           file=sys.stderr)

@@ -91,8 +91,11 @@ class GAVEEncoder(nn.Module):
         super().__init__()
         if fusion not in FUSIONS:
             raise ValueError(f"GAVEEncoder: fusion must be one of {FUSIONS}, got {fusion!r}")
-        if not 1 <= scales <= len(DILATIONS):
-            raise ValueError(f"GAVEEncoder: scales must be 1..{len(DILATIONS)}, got {scales}")
+        for name, value in (("n_grid", n_grid), ("n_group", n_group), ("feat_dim", feat_dim), ("out_dim", out_dim)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"GAVEEncoder: {name} must be a whole number >= 1, got {value!r}")
+        if isinstance(scales, bool) or not isinstance(scales, int) or not 1 <= scales <= len(DILATIONS):
+            raise ValueError(f"GAVEEncoder: scales must be 1..{len(DILATIONS)}, got {scales!r}")
         if feat_dim % n_group:
             raise ValueError(f"GAVEEncoder: n_group={n_group} must divide feat_dim={feat_dim}")
         self.fusion, self.scales, self.backend = fusion, scales, backend

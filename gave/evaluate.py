@@ -16,23 +16,16 @@ from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
 from . import metrics
-from .checkpoint import load_released_encoder, read_checkpoint
+from .checkpoint import CheckpointError, load_model, pick_device
+from .config import DataConfig, add_options, data_from_args, whole_number
 from .data import build_dataset
 from .geometry import backproject
-from .pipeline import Registration
+from .pipeline import ALIGNMENTS
 from .sift import ransac_rigid, sift_matches
-from .train import CHECKPOINT_FORMAT, model_from_checkpoint, pick_device
 
 BASELINES = ("identity", "oracle", "sift")
-
-
-def load_model(path, backend="auto"):
-    """A Registration model from a gave.train checkpoint or a released GAVE .pkl (read
-    once, with the unpickler that needs no yacs)."""
-    ckpt = read_checkpoint(path)
-    if isinstance(ckpt, dict) and ckpt.get("format") == CHECKPOINT_FORMAT:
-        return model_from_checkpoint(ckpt, backend)[0]
-    return Registration(load_released_encoder(ckpt, backend=backend))
+# What evaluation reads by default: held-out synthetic scenes.
+EVAL_DATA = DataConfig(split="test", scenes=16, pairs_per_scene=4)
 
 
 def _pixel_centres(idx, W):
@@ -40,18 +33,28 @@ def _pixel_centres(idx, W):
 
 
 class ModelMethod:
-    def __init__(self, model, boost, seed):
-        self.model, self.boost, self.seed = model.eval(), boost, seed
+    """A Registration model as an evaluate() method; alignment names the randomized
+    Procrustes' subsets (gave.pipeline.ALIGNMENTS: "boost", the paper's evaluation, or
+    "train", those of training)."""
+
+    def __init__(self, model, alignment="boost", seed=0):
+        if alignment not in ALIGNMENTS:
+            raise ValueError(f"alignment must be one of {sorted(ALIGNMENTS)}, got {alignment!r}")
+        self.model, self.alignment, self.seed = model.eval(), alignment, seed
 
     @torch.no_grad()
     def __call__(self, b, batch_index):
         g = torch.Generator().manual_seed(self.seed + batch_index)
-        out = self.model(b["rgb0"], b["depth0"], b["rgb1"], b["depth1"], b["K"], boost=self.boost, generator=g)
+        out = self.model(b["rgb0"], b["depth0"], b["rgb1"], b["depth1"], b["K"], alignment=self.alignment,
+                         generator=g)
         H, W = b["depth0"].shape[2:]
         p0, p1 = backproject(b["depth0"], b["K"]), backproject(b["depth1"], b["K"])
         take = lambda p, i: p.gather(1, i[..., None].expand(*i.shape, 3))  # noqa: E731
-        matches = [(take(p0, out["idx0"])[k], take(p1, out["idx1"])[k], _pixel_centres(out["idx1"][k], W))
-                   for k in range(len(p0))]
+        # Matches at pixels without depth have no 3-D point: they are left out (none correct).
+        has_depth = lambda d, i: (d[:, 0].flatten(1) > 0).gather(1, i)  # noqa: E731
+        valid = has_depth(b["depth0"], out["idx0"]) & has_depth(b["depth1"], out["idx1"])
+        matches = [(take(p0, out["idx0"])[k][valid[k]], take(p1, out["idx1"])[k][valid[k]],
+                    _pixel_centres(out["idx1"][k], W)[valid[k]]) for k in range(len(p0))]
         return out["Rt"], matches
 
 
@@ -97,8 +100,11 @@ def evaluate(methods, dataset, device, batch_size=8, progress=True, per_pair=Fal
             r["rot"].append(metrics.rotation_error(Rt[:, :, :3], Rt_gt[:, :, :3]))
             r["trans"].append(metrics.translation_error(Rt[:, :, 3], Rt_gt[:, :, 3]))
             for k in range(len(Rt)):
-                r["chamfer"].append(metrics.chamfer(p0[k][v0[k]][None].double(), p1[k][v1[k]][None].double(),
-                                                    Rt[k:k + 1], Rt_gt[k:k + 1]))
+                if v0[k].any() and v1[k].any():
+                    r["chamfer"].append(metrics.chamfer(p0[k][v0[k]][None].double(), p1[k][v1[k]][None].double(),
+                                                        Rt[k:k + 1], Rt_gt[k:k + 1]))
+                else:  # no valid points: no distance to measure, never a success
+                    r["chamfer"].append(torch.full((1,), float("inf"), dtype=torch.float64))
                 if matches is not None:
                     m0, m1, uv1 = (x.cpu() for x in matches[k])
                     if len(m0):
@@ -191,53 +197,66 @@ def _parser():
     p.add_argument("--checkpoint", action="append", default=[],
                    help="a gave.train checkpoint or a released GAVE .pkl; NAME=PATH names its row (repeatable)")
     p.add_argument("--baselines", default="identity,sift", help=f"comma-separated, from {BASELINES} ('' for none)")
-    p.add_argument("--dataset", default="synthetic")
-    p.add_argument("--root", default=None)
-    p.add_argument("--split", default="test")
-    p.add_argument("--frames", default="0:1", help="fraction range of each sequence, e.g. 0.7:1")
-    p.add_argument("--spacing", type=int, default=20)
-    p.add_argument("--size", type=int, default=128)
-    p.add_argument("--scenes", type=int, default=16, help="synthetic: held-out scenes")
-    p.add_argument("--pairs-per-scene", type=int, default=4)
-    p.add_argument("--limit", type=int, default=None, help="evaluate the first N pairs only")
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--boost-alignment", action="store_true", help="100 subsets of 20 (the paper's boost)")
-    p.add_argument("--backend", default="auto", help="bilateral_slice backend of GAVE's LLT layers")
+    add_options(p, DataConfig, EVAL_DATA)
+    p.add_argument("--limit", type=whole_number(1), default=None, help="evaluate the first N pairs only")
+    p.add_argument("--batch-size", type=whole_number(1), default=8)
+    p.add_argument("--alignment", choices=sorted(ALIGNMENTS), default="boost",
+                   help="the randomized Procrustes' subsets: boost (the paper's evaluation, 100 of 20; default) "
+                        "or train (those of training)")
+    p.add_argument("--backend", default="auto", choices=("auto", "native", "warp", "reference"),
+                   help="bilateral_slice backend of GAVE's LLT layers")
     p.add_argument("--device", default="auto")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=whole_number(0), default=0)
     p.add_argument("--out", default="results/eval")
     return p
 
 
-def run(argv=None):
-    """The command line's work; returns {method: metrics}."""
-    args = _parser().parse_args(argv)
-    device = pick_device(args.device)
-    baselines = [b for b in args.baselines.split(",") if b]
+def methods_for(checkpoints, baselines, device, alignment="boost", backend="auto", seed=0):
+    """{row name: method} of checkpoints ({name: path}) and baselines (names of BASELINES)."""
     unknown = [b for b in baselines if b not in BASELINES]
     if unknown:
-        raise SystemExit(f"--baselines: unknown {unknown}; choose from {BASELINES}")
+        raise ValueError(f"unknown baselines {unknown}; choose from {BASELINES}")
+    methods = {name: ModelMethod(load_model(path, backend).to(device), alignment, seed)
+               for name, path in checkpoints.items()}
+    for b in baselines:
+        methods[b] = sift_method(seed) if b == "sift" else fixed_pose_method(b)
+    return methods
+
+
+def evaluate_and_write(methods, data, device, out, title, seed=0, limit=None, batch_size=8):
+    """Every method on the pairs `data` names; the tables printed and written to `out`."""
+    dataset = build_dataset(data, seed=seed)
+    if limit:
+        dataset = Subset(dataset, range(min(limit, len(dataset))))
+    results = evaluate(methods, dataset, device, batch_size)
+    text = write(results, out, title.format(pairs=len(dataset)))
+    print_text(text)
+    print(f"wrote {out}/results.md, results.json, results.csv", file=sys.stderr)
+    return results
+
+
+def run(argv=None):
+    """The command line's work; returns {method: metrics}."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    data = data_from_args(args, EVAL_DATA, parser)
+    baselines = [b for b in args.baselines.split(",") if b]
     if not args.checkpoint and not baselines:
-        raise SystemExit("nothing to evaluate: give --checkpoint and/or --baselines")
-    dataset = build_dataset(args.dataset, args.root, args.split, args.size, args.spacing, args.frames,
-                            args.scenes, args.pairs_per_scene, args.seed)
-    if args.limit:
-        dataset = Subset(dataset, range(min(args.limit, len(dataset))))
-    methods = {}
+        parser.error("nothing to evaluate: give --checkpoint and/or --baselines")
+    checkpoints = {}
     for spec in args.checkpoint:
         name, _, path = spec.rpartition("=")
         if not os.path.isfile(path):
-            raise SystemExit(f"--checkpoint: no file {path}")
-        methods[name or os.path.basename(os.path.dirname(os.path.abspath(path))) or path] = ModelMethod(
-            load_model(path, args.backend).to(device), args.boost_alignment, args.seed)
-    for b in baselines:
-        methods[b] = sift_method(args.seed) if b == "sift" else fixed_pose_method(b)
-    results = evaluate(methods, dataset, device, args.batch_size)
-    title = (f"Evaluation on {args.dataset} ({args.split}, {len(dataset)} pairs, {args.size}x{args.size}"
-             f"{', boosted alignment' if args.boost_alignment else ''})")
-    print_text(write(results, args.out, title))
-    print(f"wrote {args.out}/results.md, results.json, results.csv", file=sys.stderr)
-    return results
+            parser.error(f"--checkpoint: no file {path}")
+        checkpoints[name or os.path.basename(os.path.dirname(os.path.abspath(path))) or path] = path
+    device = pick_device(args.device)
+    try:
+        methods = methods_for(checkpoints, baselines, device, args.alignment, args.backend, args.seed)
+    except (CheckpointError, ValueError) as e:
+        parser.error(str(e))
+    title = (f"Evaluation on {data.dataset} ({data.split}, {{pairs}} pairs, {data.size}x{data.size}, "
+             f"{args.alignment} alignment)")
+    return evaluate_and_write(methods, data, device, args.out, title, args.seed, args.limit, args.batch_size)
 
 
 def main(argv=None):

@@ -10,7 +10,11 @@ from .correspondence import correspondences
 from .depth import preprocess_depth
 from .geometry import backproject, invert, transform
 from .losses import CORRESPONDENCE_WEIGHT, depth_loss, photometric_loss, pose_loss
-from .render import render
+from .render import render_points
+
+# The randomized weighted Procrustes' subsets (count, size): those of training, and the
+# paper's boost for evaluation (gave.evaluate --alignment).
+ALIGNMENTS = {"train": TRAIN_SUBSETS, "boost": EVAL_SUBSETS}
 
 
 def _gather(points, idx):
@@ -35,13 +39,13 @@ class Registration(nn.Module):
             f = self.encoder(rgb, d)
         return f.float()
 
-    def forward(self, rgb0, depth0, rgb1, depth1, K, Rt_gt=None, supervised=False, boost=False,
+    def forward(self, rgb0, depth0, rgb1, depth1, K, Rt_gt=None, supervised=False, alignment="train",
                 generator=None):
         f0, f1 = self.features(rgb0, depth0), self.features(rgb1, depth1)
         p0, p1 = backproject(depth0, K), backproject(depth1, K)
         i0, i1, w = correspondences(f0, f1, depth0[:, 0] > 0, depth1[:, 0] > 0, self.top)
         P, Q = _gather(p0, i0), _gather(p1, i1)
-        subsets, size = EVAL_SUBSETS if (boost or not self.training) else TRAIN_SUBSETS
+        subsets, size = ALIGNMENTS[alignment]
         Rt = randomized_procrustes(P, Q, w, subsets, size, generator)
         out = {"Rt": Rt, "idx0": i0, "idx1": i1, "weights": w}
         if not self.training and Rt_gt is None:
@@ -57,7 +61,7 @@ class Registration(nn.Module):
         for Rt_k, pts, rgb_src, rgb_dst, depth_dst in ((Rt, p0, rgb0, rgb1, depth1),
                                                        (invert(Rt), p1, rgb1, rgb0, depth0)):
             values = rgb_src.flatten(2).transpose(1, 2)
-            image, mask, rdepth = render(transform(Rt_k, pts), values, K, H, W)
+            image, mask, rdepth = render_points(transform(Rt_k, pts), values, K, H, W)
             photo = photo + photometric_loss(image, rgb_dst, mask)
             geo = geo + depth_loss(rdepth, depth_dst, mask)
         losses["photometric"], losses["depth"] = photo / 2, geo / 2

@@ -14,7 +14,7 @@ POINTS_PER_PIXEL = 16
 MAX_ALPHA = 0.99
 
 
-def render(points, values, K, H, W, radius=RADIUS, k=POINTS_PER_PIXEL):
+def render_points(points, values, K, H, W, radius=RADIUS, k=POINTS_PER_PIXEL):
     """Renders camera-frame points (B, N, 3) carrying values (B, N, C) into (B, C, H, W),
     with the coverage mask (B, 1, H, W) and the composited depth (B, 1, H, W).
     Gradients flow to the points' positions (through alpha and depth) and values."""

@@ -2,9 +2,11 @@
 
 Unsupervised (UR&R's losses) or supervised (ground-truth pose), GAVE with any fusion or
 UR&R's encoders, on CPU or CUDA, one process or many (torchrun: DistributedDataParallel,
-rank-0 logging and checkpoints). Checkpoints are written atomically and hold model,
-optimiser, step and config; --resume continues exactly: the data order and the
-alignment's random subsets are functions of (seed, step), not of a running state.
+rank-0 logging and checkpoints). Checkpoints (gave/checkpoint.py) are written atomically
+and hold model, optimiser, step and config; --resume continues exactly with the
+checkpoint's config (the data order and the alignment's random subsets are functions of
+(seed, step), not of a running state). A folder that holds a run is never overwritten
+unless --overwrite says so, and nothing is written before the data and model are ready.
 """
 
 import argparse
@@ -21,71 +23,10 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
-from .config import TrainConfig, add_arguments, from_args
+from .checkpoint import (LAST, build_model, checkpoint_config, load_checkpoint, pick_device,
+                         remove_stale_temporaries, save_atomic, training_checkpoint)
+from .config import RESUMABLE, ConfigError, DataConfig, TrainConfig, add_arguments, from_args, given_options
 from .data import InMemory, build_dataset
-from .models import build_encoder
-from .pipeline import Registration
-
-CHECKPOINT_FORMAT = "gave-train-1"
-LAST = "last.pt"
-
-
-def pick_device(name, local_rank=0):
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        name = f"cuda:{local_rank}"
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError(f"device {name!r} asked for, but no CUDA device is visible")
-    return device
-
-
-def save_atomic(obj, path):
-    """torch.save to a temporary file in the same folder, flushed, then renamed over
-    `path`: a crash leaves either the old checkpoint or the new one, never half of one."""
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def build_model(config):
-    encoder = build_encoder(config.model, config.fusion, config.n_grid, config.n_group, config.scales,
-                            config.backend)
-    return Registration(encoder)
-
-
-def load_checkpoint(path, map_location="cpu"):
-    ckpt = torch.load(path, map_location=map_location, weights_only=False)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a checkpoint written by gave.train")
-    return ckpt
-
-
-def export_weights(checkpoint_path, path, dtype=torch.float16):
-    """A small copy of a training checkpoint for sharing: the model's weights in `dtype`
-    (float16 halves them), its config and step, no optimiser state. It loads like any
-    checkpoint (model_from_checkpoint, gave.evaluate); weights come back as float32."""
-    ckpt = load_checkpoint(checkpoint_path)
-    model = {k: v.to(dtype) if v.is_floating_point() else v for k, v in ckpt["model"].items()}
-    save_atomic({"format": CHECKPOINT_FORMAT, "model": model, "step": ckpt["step"], "config": ckpt["config"]},
-                path)
-
-
-def model_from_checkpoint(path_or_checkpoint, backend=None):
-    """(Registration model with the checkpoint's weights, its TrainConfig), from a path
-    or an already loaded checkpoint dict."""
-    ckpt = load_checkpoint(path_or_checkpoint) if isinstance(path_or_checkpoint, str) else path_or_checkpoint
-    config = TrainConfig(**ckpt["config"])
-    if backend:
-        config.backend = backend
-    model = build_model(config)
-    model.load_state_dict(ckpt["model"])
-    return model, config
-
 
 def _step_generator(config, step, rank):
     # The alignment's random subsets depend only on (seed, step, rank): resumable exactly.
@@ -97,9 +38,13 @@ class Logger:
 
     FIELDS = ("step", "loss", "photometric", "depth", "correspondence", "samples_per_s", "elapsed_s")
 
-    def __init__(self, out, resume):
+    def __init__(self, out, resume_step=None):
+        """resume_step: the checkpoint's step when resuming (rows after it, logged before a
+        kill, are dropped: the resumed run logs those steps again), else None (a new log)."""
         self.csv_path = os.path.join(out, "log.csv")
-        new = not (resume and os.path.exists(self.csv_path))
+        new = resume_step is None or not os.path.exists(self.csv_path)
+        if not new:
+            _truncate_log(self.csv_path, resume_step)
         self.file = open(self.csv_path, "w" if new else "a", newline="", encoding="utf-8")
         self.csv = csv.DictWriter(self.file, self.FIELDS)
         if new:
@@ -126,13 +71,58 @@ class Logger:
             self.tb.close()
 
 
+def _truncate_log(path, step):
+    """Keeps log.csv's rows up to `step`, rewritten atomically."""
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))
+    keep = rows[:1] + [r for r in rows[1:] if r and r[0].isdigit() and int(r[0]) <= step]
+    if len(keep) == len(rows):
+        return
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w", newline="", encoding="utf-8") as f:
+        csv.writer(f).writerows(keep)
+    os.replace(tmp, path)
+
+
+def existing_run(out):
+    """The step of the checkpoint in `out` (None when it holds none)."""
+    path = os.path.join(out, LAST)
+    if not os.path.exists(path):
+        return None
+    try:
+        return load_checkpoint(path)["step"]
+    except ValueError:
+        return "unreadable"
+
+
+def resumed_config(config, given, source):
+    """The config a resumed run continues with: the checkpoint's, with those given options
+    that may change on resume (RESUMABLE); another given option that contradicts the
+    checkpoint is an error naming it."""
+    ckpt = load_checkpoint(os.path.join(config.out, LAST))
+    saved = checkpoint_config(ckpt, os.path.join(config.out, LAST))
+    flat_saved = dict(dataclasses.asdict(saved), **dataclasses.asdict(saved.data))
+    given = dict(given)
+    if isinstance(given.get("data"), dict):  # a config file's [data] table
+        given.update(given.pop("data"))
+    given = {name.replace("-", "_"): value for name, value in given.items()}
+    for name, value in given.items():
+        if name in RESUMABLE or name in ("out", "config", "overwrite"):
+            continue
+        if flat_saved.get(name) != value:
+            raise ConfigError(
+                f"{source}: --{name.replace('_', '-')} {value!r} contradicts the checkpoint's {flat_saved.get(name)!r}: "
+                f"--resume continues the run as it was trained; only {', '.join('--' + n.replace('_', '-') for n in RESUMABLE)} "
+                f"may change")
+    kept = {name: value for name, value in given.items() if name in RESUMABLE}
+    return dataclasses.replace(saved, out=config.out, resume=True,
+                               **{k: v for k, v in kept.items() if k != "resume"}), ckpt
+
+
 def _batches(dataset, config, world, rank, start_step):
     """(step, batch) from start_step on: each epoch's order is DistributedSampler's for
     (seed, epoch), so a resumed run sees exactly the batches it would have seen."""
     per_epoch = len(dataset) // (config.batch_size * world)
-    if per_epoch == 0:
-        raise ValueError(f"the dataset has {len(dataset)} pairs, fewer than one batch of "
-                         f"{config.batch_size} per process x {world} processes")
     sampler = DistributedSampler(dataset, world, rank, shuffle=True, seed=config.seed, drop_last=True)
     step = start_step
     while True:
@@ -153,8 +143,7 @@ def _to(batch, device):
 
 def training_set(config, progress=True):
     """The training pairs that `config` names, in memory if config.cache."""
-    dataset = build_dataset(config.dataset, config.root, config.split, config.size, config.spacing,
-                            config.frames, config.scenes, config.pairs_per_scene, config.seed)
+    dataset = build_dataset(config.data, seed=config.seed)
     return InMemory(dataset, config.workers, progress) if config.cache else dataset
 
 
@@ -174,33 +163,53 @@ def train(config, progress=True, dataset=None):
     if config.amp and device.type != "cuda":
         raise ValueError("--amp needs a CUDA device")
     is_main = rank == 0
+    last = os.path.join(config.out, LAST)
+    ckpt = None
+    if config.resume:
+        if not os.path.exists(last):
+            raise FileNotFoundError(f"--resume: no checkpoint at {last}")
+        ckpt = load_checkpoint(last)
+    elif not config.overwrite and existing_run(config.out) is not None:
+        raise FileExistsError(f"{config.out} holds a checkpoint at step {existing_run(config.out)}: pass --resume to "
+                              f"continue it, --overwrite to start again there, or choose another --out")
     torch.manual_seed(config.seed)  # the same initial weights on every rank
     model = build_model(config).to(device)
     model.amp = config.amp
     optimiser = torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps,
                                  weight_decay=config.weight_decay)
-    os.makedirs(config.out, exist_ok=True)
-    last = os.path.join(config.out, LAST)
     step = 0
-    if config.resume:
-        if not os.path.exists(last):
-            raise FileNotFoundError(f"--resume: no checkpoint at {last}")
-        ckpt = load_checkpoint(last)
+    if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         optimiser.load_state_dict(ckpt["optimizer"])
         step = ckpt["step"]
+    # The data before anything is written: a run that cannot read its data leaves the folder as it was.
     if dataset is None:
         dataset = training_set(config, progress=is_main and progress)
+    if len(dataset) < config.batch_size * world:
+        raise ValueError(f"the dataset has {len(dataset)} pairs, fewer than one batch of "
+                         f"{config.batch_size} per process x {world} processes")
+    state = {"logger": None}
+
+    def prepare_output():
+        """The run's folder, made ready before the first write (after the first step, or on
+        Ctrl-C): the data and model have then loaded and run."""
+        if state["logger"] is None and is_main:
+            os.makedirs(config.out, exist_ok=True)
+            remove_stale_temporaries(config.out)
+            if config.overwrite and not config.resume:
+                _clear_run(config.out)
+            state["logger"] = Logger(config.out, start_step if config.resume else None)
+        return state["logger"]
+
+    start_step = step
     net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None) \
         if distributed else model
 
     def checkpoint():
         if is_main:
-            save_atomic({"format": CHECKPOINT_FORMAT, "model": model.state_dict(),
-                         "optimizer": optimiser.state_dict(), "step": step,
-                         "config": dataclasses.asdict(config)}, last)
+            prepare_output()
+            save_atomic(training_checkpoint(model, optimiser, step, config), last)
 
-    logger = Logger(config.out, config.resume) if is_main else None
     bar = tqdm(total=config.steps, initial=step, disable=not (is_main and progress), unit="step",
                dynamic_ncols=True, file=sys.stderr)
     model.train()
@@ -226,7 +235,7 @@ def train(config, progress=True, dataset=None):
                     row = {"step": step, "loss": loss.item(), "samples_per_s": rate,
                            "elapsed_s": time.perf_counter() - start}
                     row.update({k: v.item() for k, v in out.get("losses", {}).items()})
-                    logger.log(row)
+                    prepare_output().log(row)
                 if step % config.checkpoint_every == 0:
                     checkpoint()
                 if step >= config.steps:
@@ -245,8 +254,8 @@ def train(config, progress=True, dataset=None):
         raise
     finally:
         bar.close()
-        if logger:
-            logger.close()
+        if state["logger"]:
+            state["logger"].close()
     if is_main and progress:
         peak = (f"; peak GPU memory {torch.cuda.max_memory_allocated(device) / 2**20:.0f} MiB"
                 if device.type == "cuda" else "")
@@ -255,10 +264,37 @@ def train(config, progress=True, dataset=None):
     return model
 
 
+def _clear_run(out):
+    """--overwrite: the previous run's checkpoint and logs go (only those: other files stay)."""
+    import shutil
+
+    for name in (LAST, "log.csv"):
+        if os.path.exists(os.path.join(out, name)):
+            os.remove(os.path.join(out, name))
+    shutil.rmtree(os.path.join(out, "tensorboard"), ignore_errors=True)
+
+
 def main(argv=None):
     parser = add_arguments(argparse.ArgumentParser(
-        prog="python -m gave.train", description="Train GAVE (or a UR&R baseline) on RGB-D pairs."))
-    config = from_args(parser.parse_args(argv))
+        prog="python -m gave.train", description="Train GAVE (or a UR&R baseline) on RGB-D pairs.",
+        epilog="--resume continues the run in --out with its checkpoint's config; of the options only "
+               + ", ".join("--" + n.replace("_", "-") for n in RESUMABLE) + " may change then."))
+    args = parser.parse_args(argv)
+    config = from_args(args, parser)
+    if config.resume and config.overwrite:
+        parser.error("--resume continues a run and --overwrite starts one again: pass one of them")
+    if config.resume:
+        given = dict(given_options(args, TrainConfig), **given_options(args, DataConfig))
+        if args.config:
+            from .config import read_file
+
+            given = dict(read_file(args.config), **given)
+        try:
+            config, _ = resumed_config(config, given, "--resume")
+        except FileNotFoundError as e:
+            parser.error(f"--resume: {e}")
+        except (ConfigError, ValueError) as e:
+            parser.error(str(e))
     try:
         train(config)
     except KeyboardInterrupt:

@@ -10,13 +10,15 @@ import pytest
 import torch
 from PIL import Image
 
-from gave.data import SHARED_7SCENES, DataError, FramePairs, InMemory, SyntheticPairs, build_dataset, scannet, threedmatch, tum
+from gave.config import DataConfig
+from gave.data import DataError, FramePairs, InMemory, SyntheticPairs, build_dataset, scannet, threedmatch, tum
 from gave.data.pairs import resize_crop
 from gave.data.readers import quaternion_matrix
 from gave.geometry import backproject, project, transform
 from gave.metrics import rotation_error
 
 K_FIX = np.array([[60.0, 0, 40.0], [0, 60.0, 30.0], [0, 0, 1]])
+SHARED_7SCENES = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "7scenes-redkitchen")
 
 
 def _rot(axis, deg):
@@ -161,11 +163,48 @@ def test_tum_association_interpolation_and_depth_scale(tmp_path):
     assert item["depth0"].max().item() == pytest.approx(d.max(), rel=1e-5) or item["depth0"].max().item() <= d.max()
 
 
-def test_tum_without_known_camera_asks_for_K(tmp_path):
+def test_tum_without_known_camera_asks_for_its_intrinsics(tmp_path):
     root = tmp_path / "my_sequence"
     _write_tum(root)
-    with pytest.raises(DataError, match="pass K"):
+    with pytest.raises(DataError, match="pass its intrinsics, --intrinsics fx,fy,cx,cy"):
         tum(root)
+    ds = build_dataset(DataConfig(dataset="tum", root=str(root), spacing=2, size=32, intrinsics="500,500,40,30"))
+    assert ds.pairs[0][0].K[0, 0] == 500
+
+
+@pytest.mark.parametrize("list_file, line, bad", [("groundtruth.txt", 2, "0.1 nan 0 0 0 0 0 1"),
+                                                  ("groundtruth.txt", 3, "100.1 0.1 inf 0 0 0 0 1"),
+                                                  ("groundtruth.txt", 2, "100.0 zero 0 0 0 0 0 1"),
+                                                  ("rgb.txt", 3, "one rgb/x.png")])
+def test_tum_lists_with_bad_numbers_name_the_file_and_line(tmp_path, list_file, line, bad):
+    root = tmp_path / "rgbd_dataset_freiburg1_xyz"
+    _write_tum(root)
+    lines = (root / list_file).read_text().splitlines()
+    lines[line - 1] = bad
+    (root / list_file).write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=rf"{list_file}, line {line}, column \d+: expected a finite number"):
+        tum(root)
+
+
+@pytest.mark.parametrize("value", ["nan", "inf"])
+def test_non_finite_intrinsics_name_the_file_and_line(tmp_path, value):
+    _write_threedmatch(tmp_path, n=2)
+    path = tmp_path / "kitchen" / "camera-intrinsics.txt"
+    path.write_text(f"60 0 40\n0 {value} 30\n0 0 1\n")
+    with pytest.raises(DataError, match=r"camera-intrinsics.txt, line 2: intrinsics must be finite"):
+        threedmatch(tmp_path)
+
+
+def test_missing_intrinsics_name_where_they_were_looked_for(tmp_path):
+    _write_threedmatch(tmp_path, n=2)
+    os.remove(tmp_path / "kitchen" / "camera-intrinsics.txt")
+    scene = tmp_path / "kitchen"
+    with pytest.raises(DataError, match=rf"missing {scene / 'camera-intrinsics.txt'}"):
+        threedmatch(scene)  # a scene folder given as the root
+    with pytest.raises(DataError, match=rf"missing {scene / 'camera-intrinsics.txt'}"):
+        threedmatch(tmp_path)  # a folder of scenes
+    with pytest.raises(DataError, match=rf"missing {scene / 'seq-01' / 'camera-intrinsics.txt'}: .* holds frames"):
+        threedmatch(scene / "seq-01")  # one sequence folder
 
 
 def test_missing_file_is_named(tmp_path):
@@ -259,11 +298,11 @@ def test_synthetic_motion_holes_and_geometry():
 
 def test_build_dataset_errors():
     with pytest.raises(ValueError, match="dataset must be one of"):
-        build_dataset("kitti")
+        build_dataset(DataConfig(dataset="kitti"))
     with pytest.raises(ValueError, match="needs a root"):
-        build_dataset("3dmatch")
+        build_dataset(DataConfig(dataset="3dmatch"))
     with pytest.raises(ValueError, match="frame range"):
-        build_dataset("3dmatch", root="x", frames="0.7")
+        build_dataset(DataConfig(dataset="3dmatch", root="x", frames="0.7"))
 
 
 needs_7scenes = pytest.mark.skipif(not os.path.isdir(SHARED_7SCENES),
@@ -283,5 +322,6 @@ def test_7scenes_sequence_reads_in_the_3dmatch_layout():
         _check_relative_pose(item, f0.pose, f1.pose)
         angles.append(rotation_error(item["Rt"][None, :, :3], torch.eye(3)[None]).item())
     assert 2 < np.mean(angles) < 15  # the README: about 7 degrees between frames 20 apart
-    train, held_out = (build_dataset("3dmatch", SHARED_7SCENES, frames=f, size=64) for f in ("0:0.7", "0.7:1"))
+    train, held_out = (build_dataset(DataConfig(dataset="3dmatch", root=SHARED_7SCENES, frames=f, size=64))
+                       for f in ("0:0.7", "0.7:1"))
     assert {p[0].number for p in train.pairs}.isdisjoint(p[0].number for p in held_out.pairs)

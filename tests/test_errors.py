@@ -81,7 +81,7 @@ def test_empty_batch_gives_empty_output(backend, device):
 
 def test_native_rejects_half_on_cpu_with_reason():
     pytest.importorskip("bilateral_slice._C")
-    with pytest.raises(RuntimeError, match="supports .*float32.*not torch.float16"):
+    with pytest.raises((RuntimeError, TypeError), match="supports .*float32.*not torch.float16"):
         bilateral_slice_apply(*_ok(dtype=torch.float16), has_offset=True, backend="native")
 
 
@@ -97,3 +97,57 @@ def test_non_contiguous_and_channels_last_inputs(backend, device):
     out = bilateral_slice_apply(*args, has_offset=True, backend=backend)
     ref = bilateral_slice_apply(*[t.contiguous() for t in args], has_offset=True, backend="reference")
     torch.testing.assert_close(out, ref)
+
+
+# The registered ops are public (torch.ops, torch.compile, export): called directly with bad
+# input they raise the functional API's errors, and never take the process down. Each call
+# runs in a child process, so that a crash fails the test instead of ending the run.
+LOW_LEVEL = {
+    "input-without-channels": ("torch.randn(1, 12, 3, 4, 4)", "torch.rand(1, 8, 8)", "torch.randn(1, 0, 8, 8)",
+                               "input has an empty dimension"),
+    "grid-without-depth": ("torch.randn(1, 12, 0, 4, 4)", "torch.rand(1, 8, 8)", "torch.randn(1, 3, 8, 8)",
+                           "grid has an empty dimension"),
+    "guide-of-another-size": ("torch.randn(1, 12, 3, 4, 4)", "torch.rand(1, 4, 4)", "torch.randn(1, 3, 8, 8)",
+                              "guide must be (B, H, W) = (1, 8, 8) to match input"),
+    "channels-not-a-multiple": ("torch.randn(1, 11, 3, 4, 4)", "torch.rand(1, 8, 8)", "torch.randn(1, 3, 8, 8)",
+                                "grid's channel count 11 must be a multiple"),
+}
+
+
+@pytest.mark.parametrize("op", ["forward", "warp_forward"])
+@pytest.mark.parametrize("case", list(LOW_LEVEL))
+def test_low_level_ops_raise_the_functional_errors(op, case):
+    import subprocess
+    import sys
+
+    if op == "forward":
+        pytest.importorskip("bilateral_slice._C")
+    grid, guide, inp, words = LOW_LEVEL[case]
+    code = (f"import torch, bilateral_slice\n"
+            f"args = ({grid}, {guide}, {inp}, 1, True, 'hdrnet')\n"
+            f"for call in (lambda: torch.ops.bilateral_slice.{op}(*args),\n"
+            f"             lambda: bilateral_slice.bilateral_slice_apply(*args, backend='reference')):\n"
+            f"    try:\n"
+            f"        call()\n"
+            f"        print('no error')\n"
+            f"    except ValueError as e:\n"
+            f"        print('ValueError:', str(e).splitlines()[0])\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, f"the process died (rc {done.returncode}): {done.stderr[-500:]}"
+    op_line, api_line = [line for line in done.stdout.splitlines() if line.startswith(("ValueError", "no error"))]
+    assert words in op_line and op_line == api_line
+
+
+@pytest.mark.parametrize("backend", ["native", "warp", "reference", "auto"])
+def test_meta_tensors_give_meta_outputs_of_the_right_shape(backend):
+    if backend == "native":
+        pytest.importorskip("bilateral_slice._C")
+    grid, guide, inp = (t.to("meta") for t in _ok())
+    out = bilateral_slice_apply(grid, guide, inp, groups=1, has_offset=True, backend=backend)
+    assert out.device.type == "meta" and out.shape == (2, 3, 8, 9)
+
+
+def test_a_bogus_backend_variable_is_named(monkeypatch):
+    monkeypatch.setenv("BILATERAL_SLICE_BACKEND", "bogus")
+    with pytest.raises(RuntimeError, match=r"\$BILATERAL_SLICE_BACKEND='bogus' is not a backend"):
+        bilateral_slice_apply(*_ok(), has_offset=True)

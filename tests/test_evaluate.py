@@ -77,18 +77,91 @@ def test_cli_writes_both_tables_as_markdown_json_and_csv(tmp_path):
     assert header[0] == "method" and "rotation_median" in header
 
 
-def test_cli_evaluates_a_trained_checkpoint(tmp_path):
-    from gave.config import TrainConfig
-    from gave.train import LAST, train
+def _trained(tmp_path):
+    from gave.checkpoint import LAST
+    from gave.config import DataConfig, TrainConfig
+    from gave.train import train
 
     run = str(tmp_path / "run")
-    train(TrainConfig(size=32, scenes=1, pairs_per_scene=2, batch_size=2, steps=1, device="cpu", out=run),
-          progress=False)
-    res = evaluate.run(["--checkpoint", f"mine={os.path.join(run, LAST)}", "--baselines", "", "--size", "32",
-                         "--scenes", "1", "--pairs-per-scene", "2", "--device", "cpu", "--boost-alignment",
-                         "--out", str(tmp_path / "eval")])
+    train(TrainConfig(data=DataConfig(size=32, scenes=1, pairs_per_scene=2), batch_size=2, steps=1, device="cpu",
+                      out=run), progress=False)
+    return os.path.join(run, LAST)
+
+
+def test_cli_evaluates_a_trained_checkpoint(tmp_path):
+    res = evaluate.run(["--checkpoint", f"mine={_trained(tmp_path)}", "--baselines", "", "--size", "32",
+                        "--scenes", "1", "--pairs-per-scene", "2", "--device", "cpu", "--alignment", "boost",
+                        "--out", str(tmp_path / "eval")])
     assert set(res) == {"mine"} and math.isfinite(res["mine"]["rotation_mean"])
     assert 0 <= res["mine"]["correspondence_acc@10px"] <= 100
+
+
+def test_the_alignment_setting_changes_the_alignment(tmp_path):
+    from gave.checkpoint import load_model
+    from torch.utils.data import DataLoader
+
+    model = load_model(_trained(tmp_path))
+    batch = next(iter(DataLoader(SyntheticPairs(1, 2, 32, seed=3, split="test"), 2)))
+    poses = {a: evaluate.ModelMethod(model, a, seed=0)(batch, 0)[0] for a in ("boost", "train")}
+    again = evaluate.ModelMethod(model, "boost", seed=0)(batch, 0)[0]
+    assert torch.equal(poses["boost"], again) and not torch.equal(poses["boost"], poses["train"])
+    with pytest.raises(ValueError, match="alignment must be one of"):
+        evaluate.ModelMethod(model, "fast")
+
+
+def _planted(tmp_path):
+    """A payload that makes a folder when unpickled, and where it would appear."""
+    target = tmp_path / "planted"
+
+    class Payload:
+        def __reduce__(self):
+            return (os.makedirs, (str(target),))
+
+    return Payload(), target
+
+
+def test_a_checkpoint_with_planted_code_is_refused_unrun(tmp_path):
+    from gave.checkpoint import FORMAT, CheckpointError, load_model
+
+    payload, target = _planted(tmp_path)
+    path = tmp_path / "evil.pt"
+    torch.save({"format": FORMAT, "model": {}, "step": 1, "config": payload}, path)
+    with pytest.raises(CheckpointError, match="refusing to load"):
+        load_model(str(path))
+    assert not target.exists()
+    done = __import__("subprocess").run([__import__("sys").executable, "-m", "gave.evaluate", "--checkpoint",
+                                         str(path), "--baselines", "", "--out", str(tmp_path / "eval")],
+                                        capture_output=True, text=True)
+    assert done.returncode == 2 and "refusing to load" in done.stderr and not target.exists()
+
+
+def test_a_released_pkl_with_planted_code_is_refused_unrun(tmp_path):
+    from gave.checkpoint import CheckpointError, read_released
+    from tests.test_gave import _released_state
+
+    payload, target = _planted(tmp_path)
+    path = tmp_path / "GAVE_3dmatch.pkl"
+    torch.save({"model": _released_state(), "cfg": payload}, path)
+    with pytest.raises(CheckpointError, match=r"refusing to load posix\.makedirs|refusing to load os\.makedirs"):
+        read_released(str(path))
+    assert not target.exists()
+
+
+def test_pairs_without_valid_points_never_count_as_successes():
+    ds = SyntheticPairs(1, 2, 32, seed=1, split="test")
+
+    class NoDepth(torch.utils.data.Dataset):
+        def __len__(self):
+            return len(ds)
+
+        def __getitem__(self, i):
+            item = dict(ds[i])
+            item["depth0"] = torch.zeros_like(item["depth0"])
+            return item
+
+    res = evaluate.evaluate({"oracle": evaluate.fixed_pose_method("oracle")}, NoDepth(), torch.device("cpu"),
+                            progress=False)["oracle"]
+    assert res["chamfer_acc@1"] == 0 and math.isinf(res["chamfer_mean"])
 
 
 def test_cli_evaluates_a_released_checkpoint(tmp_path):

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from gave import FUSIONS, GAVEEncoder, load_released_encoder, preprocess_depth
-from gave.checkpoint import read_checkpoint
+from gave.checkpoint import read_released
 
 
 def _inputs(B=2, H=24, W=32, seed=0):
@@ -171,7 +171,7 @@ def test_released_checkpoint_loads_and_matches_the_formulas(tmp_path):
         torch.save({"model": state, "cfg": cfg}, path)
     finally:
         del sys.modules["yacs"], sys.modules["yacs.config"]
-    assert read_checkpoint(str(path))["cfg"]["MODEL"]["NAME"] == "GAVE"
+    assert read_released(str(path))["cfg"]["MODEL"]["NAME"] == "GAVE"
     encoder = load_released_encoder(str(path)).double().eval()
     rgb, depth = (t.double() for t in _inputs(B=1, H=16, W=24, seed=3))
     state64 = {k: v.double() if v.is_floating_point() else v for k, v in state.items()}

@@ -9,7 +9,6 @@ from .readers import scannet, threedmatch, tum
 from .synthetic import SyntheticPairs
 
 DATASETS = ("synthetic", "scannet", "3dmatch", "tum")
-SHARED_7SCENES = "../shared/data/7scenes-redkitchen"
 
 
 def frame_range(sequences, start=0.0, stop=1.0):
@@ -29,24 +28,31 @@ def parse_range(text):
     return a, b
 
 
-def build_dataset(name="synthetic", root=None, split="train", size=DEFAULT_SIZE, spacing=DEFAULT_SPACING,
-                  frames="0:1", scenes=64, pairs_per_scene=8, seed=0, K=None):
-    """A torch Dataset of RGB-D pairs (items as gave.data.pairs.make_item returns)."""
-    if name == "synthetic":
-        return SyntheticPairs(scenes, pairs_per_scene, size, seed, split)
-    if name not in DATASETS:
-        raise ValueError(f"dataset must be one of {DATASETS}, got {name!r}")
-    if root is None:
-        raise ValueError(f"dataset {name!r} needs a root folder")
-    start, stop = parse_range(frames)
-    if name == "scannet":
-        seqs = scannet(root, split)
-    elif name == "3dmatch":
-        seqs = threedmatch(root)
+def build_dataset(data, seed=0):
+    """A torch Dataset of RGB-D pairs (items as gave.data.pairs.make_item returns) of the
+    pairs a gave.config.DataConfig names; seed: the synthetic scenes'."""
+    if data.dataset == "synthetic":
+        return SyntheticPairs(data.scenes, data.pairs_per_scene, data.size, seed, data.split)
+    if data.dataset not in DATASETS:
+        raise ValueError(f"dataset must be one of {DATASETS}, got {data.dataset!r}")
+    if data.root is None:
+        raise ValueError(f"dataset {data.dataset!r} needs a root folder (--root)")
+    start, stop = parse_range(data.frames)
+    if data.dataset == "scannet":
+        seqs = scannet(data.root, data.split)
+    elif data.dataset == "3dmatch":
+        seqs = threedmatch(data.root)
     else:
-        seqs = tum(root, K)
-    return FramePairs(frame_range(seqs, start, stop), spacing, size, source=f"{name} at {root}")
+        K = None
+        if data.intrinsics:
+            from ..config import parse_intrinsics
+
+            fx, fy, cx, cy = parse_intrinsics(data.intrinsics)
+            K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
+        seqs = tum(data.root, K)
+    return FramePairs(frame_range(seqs, start, stop), data.spacing, data.size, source=f"{data.dataset} at {data.root}",
+                      skip_invalid=data.skip_invalid)
 
 
-__all__ = ["DATASETS", "DataError", "Frame", "FramePairs", "InMemory", "SHARED_7SCENES", "SyntheticPairs", "build_dataset",
+__all__ = ["DATASETS", "DataError", "Frame", "FramePairs", "InMemory", "SyntheticPairs", "build_dataset",
            "frame_range", "scannet", "threedmatch", "tum"]

@@ -61,12 +61,25 @@ def read_depth(path, scale):
     return raw.astype(np.float32) / np.float32(scale)
 
 
+def _first_non_finite_line(path):
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for k, line in enumerate(f, 1):
+            try:
+                if not all(np.isfinite(float(v)) for v in line.split()):
+                    return k, line.strip()
+            except ValueError:
+                return k, line.strip()
+    return None, None
+
+
 def read_matrix(path, shape):
     require_file(path)
     try:
         m = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except ValueError as e:
-        raise DataError(f"unreadable matrix in {path}: {e}") from e
+        k, line = _first_non_finite_line(path)
+        where = f", line {k} ({line!r})" if k else ""
+        raise DataError(f"unreadable matrix in {path}{where}: {e}") from e
     if m.shape != shape:
         raise DataError(f"{path}: expected a {shape[0]}x{shape[1]} matrix, got shape {m.shape}")
     return m
@@ -98,7 +111,12 @@ def read_intrinsics(path):
     try:
         m = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except ValueError as e:
-        raise DataError(f"unreadable intrinsics in {path}: {e}") from e
+        k, line = _first_non_finite_line(path)
+        where = f", line {k} ({line!r})" if k else ""
+        raise DataError(f"unreadable intrinsics in {path}{where}: {e}") from e
+    if not np.isfinite(m).all():
+        k, line = _first_non_finite_line(path)
+        raise DataError(f"{path}, line {k}: intrinsics must be finite numbers, got {line!r}")
     if m.shape == (4, 4):
         m = m[:3, :3]
     if m.shape != (3, 3) or m[0, 0] <= 0 or m[1, 1] <= 0:

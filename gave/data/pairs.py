@@ -4,6 +4,7 @@ metres (nearest-neighbour resize), K moved to the crop and scale, and the relati
 pose Rt = inv(P1) @ P0 that maps view-0 points into view 1."""
 
 import os
+import warnings
 
 import numpy as np
 import torch
@@ -71,10 +72,23 @@ def pair_indices(frames, spacing):
     return [(k, at[f.number + spacing]) for k, f in enumerate(frames) if f.number + spacing in at]
 
 
-class FramePairs(torch.utils.data.Dataset):
-    """Pairs of every sequence (a list of Frame lists) at `spacing` frames."""
+# A frame needs depth at this share of its pixels (after resize and crop) to register:
+# without it the alignment has no points (all-zero depth made the SVD see only NaN).
+MIN_VALID_DEPTH = 0.01
 
-    def __init__(self, sequences, spacing=DEFAULT_SPACING, size=DEFAULT_SIZE, source="dataset"):
+
+def enough_depth(depth):
+    return bool((depth > 0).float().mean() >= MIN_VALID_DEPTH)
+
+
+class FramePairs(torch.utils.data.Dataset):
+    """Pairs of every sequence (a list of Frame lists) at `spacing` frames. A pair whose
+    frames lack valid depth (MIN_VALID_DEPTH) is a DataError naming its frames when it is
+    loaded; with skip_invalid, such pairs are found up front (every frame's depth is read
+    once), left out and counted (self.skipped)."""
+
+    def __init__(self, sequences, spacing=DEFAULT_SPACING, size=DEFAULT_SIZE, source="dataset",
+                 skip_invalid=False):
         if spacing < 1:
             raise ValueError(f"FramePairs: spacing must be >= 1, got {spacing}")
         self.size = size
@@ -82,6 +96,21 @@ class FramePairs(torch.utils.data.Dataset):
         if not self.pairs:
             n = sum(len(s) for s in sequences)
             raise DataError(f"{source}: no frame pairs {spacing} frames apart among {n} frames")
+        self.skipped = 0
+        if skip_invalid:
+            ok = {}
+            for pair in self.pairs:
+                for f in pair:
+                    if f.depth not in ok:
+                        ok[f.depth] = enough_depth(load_frame(f, size)[1])
+            kept = [p for p in self.pairs if ok[p[0].depth] and ok[p[1].depth]]
+            self.skipped = len(self.pairs) - len(kept)
+            if self.skipped:
+                warnings.warn(f"{source}: skipped {self.skipped} of {len(self.pairs)} pairs whose frames have depth "
+                              f"at fewer than {MIN_VALID_DEPTH:.0%} of their pixels")
+            if not kept:
+                raise DataError(f"{source}: none of its {len(self.pairs)} pairs has enough valid depth")
+            self.pairs = kept
 
     def __len__(self):
         return len(self.pairs)
@@ -89,5 +118,10 @@ class FramePairs(torch.utils.data.Dataset):
     def __getitem__(self, i):
         f0, f1 = self.pairs[i]
         (rgb0, d0, K), (rgb1, d1, _) = load_frame(f0, self.size), load_frame(f1, self.size)
+        for f, d in ((f0, d0), (f1, d1)):
+            if not enough_depth(d):
+                raise DataError(f"{f.depth}: depth at {float((d > 0).float().mean()):.1%} of the pixels, fewer than "
+                                f"the {MIN_VALID_DEPTH:.0%} a pair ({f0.depth} and {f1.depth}) needs to register; "
+                                f"fix the data or skip such pairs (--skip-invalid)")
         return make_item((rgb0, rgb1), (d0, d1), K, (f0.pose, f1.pose),
                          f"{os.path.dirname(f0.color)}:{f0.number}->{f1.number}")

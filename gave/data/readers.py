@@ -87,7 +87,11 @@ def threedmatch(root, scenes=None):
         raise DataError(f"3DMatch: missing folder {root}")
 
     def scene_sequences(scene_dir):
-        K = read_intrinsics(os.path.join(scene_dir, "camera-intrinsics.txt"))
+        intrinsics = os.path.join(scene_dir, "camera-intrinsics.txt")
+        if not os.path.isfile(intrinsics):
+            raise DataError(f"3DMatch: missing {intrinsics} (a scene folder holds its camera-intrinsics.txt "
+                            f"beside its seq-* folders)")
+        K = read_intrinsics(intrinsics)
         seqs = sorted(glob.glob(os.path.join(scene_dir, "seq-*")))
         if not seqs:  # frames straight in the scene folder
             return [_threedmatch_sequence(scene_dir, K)]
@@ -96,12 +100,19 @@ def threedmatch(root, scenes=None):
     if os.path.isfile(os.path.join(root, "camera-intrinsics.txt")):
         return scene_sequences(root)
     names = scenes or sorted(d for d in os.listdir(root) if os.path.isdir(os.path.join(root, d)))
+    has_frames = any(re.fullmatch(r"frame-\d+\.color\.(?:png|jpg)", f) for f in os.listdir(root))
+    if has_frames or (names and all(n.startswith("seq-") for n in names)):
+        # root is a scene (or one sequence) without its intrinsics, not a folder of scenes
+        raise DataError(f"3DMatch: missing {os.path.join(root, 'camera-intrinsics.txt')}: {root} holds "
+                        f"{'frames' if has_frames else 'seq-* folders'}, so it is a scene, whose "
+                        f"camera-intrinsics.txt belongs in it")
     if not names:
         raise DataError(f"3DMatch: no scene folders in {root}")
     return [seq for name in names for seq in scene_sequences(os.path.join(root, name))]
 
 
-def _read_tum_list(path, columns):
+def _read_tum_list(path, columns, numeric=1):
+    """The rows of a TUM list file; the first `numeric` columns must be finite numbers."""
     rows = []
     with open(require_file(path), encoding="utf-8") as f:
         for k, line in enumerate(f, 1):
@@ -111,6 +122,13 @@ def _read_tum_list(path, columns):
             parts = line.split()
             if len(parts) != columns:
                 raise DataError(f"{path}, line {k}: expected {columns} columns, got {len(parts)}")
+            for c, token in enumerate(parts[:numeric]):
+                try:
+                    ok = np.isfinite(float(token))
+                except ValueError:
+                    ok = False
+                if not ok:
+                    raise DataError(f"{path}, line {k}, column {c + 1}: expected a finite number, got {token!r}")
             rows.append(parts)
     if not rows:
         raise DataError(f"{path}: no entries")
@@ -147,13 +165,14 @@ def tum(root, K=None):
         name = os.path.basename(os.path.normpath(root))
         cam = next((v for k, v in TUM_INTRINSICS.items() if k in name), None)
         if cam is None:
-            raise DataError(f"TUM: cannot tell the camera from the folder name {name!r}; pass K")
+            raise DataError(f"TUM: cannot tell the camera from the folder name {name!r} (none of "
+                            f"{sorted(TUM_INTRINSICS)}); pass its intrinsics, --intrinsics fx,fy,cx,cy")
         fx, fy, cx, cy = cam
         K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
     K = np.asarray(K, dtype=np.float64)
     rgb = _read_tum_list(os.path.join(root, "rgb.txt"), 2)
     depth = _read_tum_list(os.path.join(root, "depth.txt"), 2)
-    gt = np.array(_read_tum_list(os.path.join(root, "groundtruth.txt"), 8), dtype=np.float64)
+    gt = np.array(_read_tum_list(os.path.join(root, "groundtruth.txt"), 8, numeric=8), dtype=np.float64)
     gt = gt[np.argsort(gt[:, 0])]
     rgb_t = np.array([float(r[0]) for r in rgb])
     frames = []

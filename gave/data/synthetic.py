@@ -155,7 +155,7 @@ def axis_angle(axis, angle):
     return np.eye(3) + math.sin(angle) * Kx + (1 - math.cos(angle)) * Kx @ Kx
 
 
-def render(scene, pose, K, size):
+def ray_cast(scene, pose, K, size):
     """RGB (3, H, W) in [0, 1], true depth (H, W) in metres (inf where nothing is hit)
     and the cosine between the ray and the surface normal."""
     ss = SUPERSAMPLE
@@ -216,7 +216,7 @@ def _camera_pair(scene, rng, K, size):
         e1 = pose1[:3, 3]
         if scene.inside_furniture(e1) or not (0.3 < e1[0] < W - 0.3 and 0.3 < e1[1] < D - 0.3 and 0.3 < e1[2] < Hr - 0.3):
             continue
-        views = [render(scene, p, K, size) for p in (pose0, pose1)]
+        views = [ray_cast(scene, p, K, size) for p in (pose0, pose1)]
         if all(float((v[1] < MAX_RANGE_M).float().mean()) > 0.8 and float(v[1].min()) > 0.4 for v in views):
             return (pose0, pose1), views
     raise RuntimeError("synthetic: no valid camera pair in 50 tries (a bug in the scene generator)")
