@@ -41,6 +41,18 @@ def _grids(text):
     raise argparse.ArgumentTypeError(f"expected n_grid values among {N_GRIDS}, e.g. 4, got {text!r}")
 
 
+def _positive_int(least):
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < least:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {least}, got {text!r}")
+        return value
+    return parse
+
+
 def _parser():
     p = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -51,8 +63,14 @@ def _parser():
                     help="comma-separated names (default: all of the device's configs)")
     op.add_argument("--compile-reference", action="store_true",
                     help="also time torch.compile of the reference")
-    op.add_argument("--warmup", type=int, default=3)
-    op.add_argument("--repeat", type=int, default=10)
+    op.add_argument("--backends", default=None,
+                    help="comma-separated peers to time (default: every one available)")
+    op.add_argument("--baseline", default=None, metavar="JSON",
+                    help="an op_<device>.json of another build on this machine, shown beside this run")
+    op.add_argument("--baseline-label", default="baseline",
+                    help="what to call the baseline's rows, e.g. the commit it was built from")
+    op.add_argument("--warmup", type=_positive_int(0), default=3)
+    op.add_argument("--repeat", type=_positive_int(1), default=10)
     op.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     enc = sub.add_parser("encoder", help="GAVE encoder forward+backward of both views: fused vs reference slicing")
     enc.add_argument("--device", default="cpu")
@@ -164,18 +182,32 @@ def run_op(args):
     unknown = [n for n in names if n not in table]
     if unknown:
         sys.exit(f"unknown config(s) {unknown}; choose from {list(table)}")
+    backends = args.backends.split(",") if args.backends else None
+    baseline = None
+    if args.baseline:
+        with open(args.baseline, encoding="utf-8") as f:
+            baseline = json.load(f)
     info = system.describe(device)
     ceilings = op.measure_ceilings(device)
     rows = []
     for name in names:
         cfg = table[name]
         rows += op.run_config(cfg, device, compile_reference=args.compile_reference,
-                              warmup=args.warmup, repeat=args.repeat,
+                              warmup=args.warmup, repeat=args.repeat, backends=backends,
                               progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True))
     text = [f"# bilateral_slice op benchmark ({device.type})", "", system.markdown_header(info), ""]
     text += [f"- {table[n].label()}" for n in names] + [""]
-    text.append(op.markdown(rows, gpu=device.type == "cuda"))
+    shown = rows
+    if baseline:
+        shown = op.with_baseline(rows, baseline["rows"], args.baseline_label)
+        text += [op.baseline_note(baseline, args.baseline_label), ""]
+    text.append(op.markdown(shown, gpu=device.type == "cuda"))
+    if baseline:
+        text += ["", op.baseline_markdown(rows, baseline["rows"], args.baseline_label)]
     result = {"system": info, "configs": {n: vars(table[n]) for n in names}, "rows": rows}
+    if baseline:
+        result["baseline"] = {"label": args.baseline_label, "system": baseline.get("system"),
+                              "rows": baseline["rows"]}
     if ceilings:
         result["ceilings"] = ceilings
         result["floors"] = {n: op.floors(table[n], ceilings) for n in names}
@@ -189,8 +221,9 @@ def run_op(args):
                         f" | {f['backward_memory_floor_ms']:.3f} / {f['backward_compute_floor_ms']:.3f} |")
     markdown = "\n".join(text) + "\n"
     print(markdown)
-    _write(args.out or os.path.join(RESULTS, system.machine_slug(info)), f"op_{device.type}",
-           markdown, result)
+    out = args.out or os.path.join(RESULTS, system.machine_slug(info))
+    _write(out, f"op_{device.type}", markdown, result)
+    system.write_text(out, info)
 
 
 def main():

@@ -1,7 +1,11 @@
 """Per-kernel GPU times of one op configuration, from torch.profiler:
-python -m bench.kernels [config] [backend]  (defaults: llt-camera native)."""
 
-import sys
+    python -m bench.kernels [CONFIG] [BACKEND]
+
+CONFIG is one of bench/configs.py's CUDA configurations (default llt-camera), BACKEND a
+peer of bench/op.py (default native)."""
+
+import argparse
 
 import torch
 from torch.profiler import ProfilerActivity, profile
@@ -10,16 +14,21 @@ from . import configs, op
 
 
 def main():
-    name = sys.argv[1] if len(sys.argv) > 1 else "llt-camera"
-    backend = sys.argv[2] if len(sys.argv) > 2 else "native"
-    cfg = configs.configs_for("cuda")[name]
+    table = configs.configs_for("cuda")
+    parser = argparse.ArgumentParser(prog="python -m bench.kernels", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("config", nargs="?", default="llt-camera", choices=list(table))
+    parser.add_argument("backend", nargs="?", default="native")
+    args = parser.parse_args()
+    cfg = table[args.config]
     device = torch.device("cuda")
-    fn = op.peer(backend, device)
-    leaves, gout = op.make_inputs(cfg, device, torch.float32, seed=0)
+    p = op.peer(args.backend, device, cfg)
+    leaves, gout = p.inputs(*op.make_inputs(cfg, device, torch.float32, seed=0))
+
     def step():
         for t in leaves:  # fresh gradients: accumulating into .grad would add a kernel of its own
             t.grad = None
-        fn(*leaves, cfg).backward(gout)
+        p.call(leaves, cfg).backward(gout)
 
     for _ in range(3):
         step()
@@ -28,7 +37,7 @@ def main():
         for _ in range(5):
             step()
         torch.cuda.synchronize()
-    print(f"{cfg.label()} / {backend}: per-kernel CUDA time over 5 forward+backward")
+    print(f"{cfg.label()} / {args.backend}: per-kernel CUDA time over 5 forward+backward")
     print(prof.key_averages().table(sort_by="cuda_time_total", row_limit=12, max_name_column_width=70))
 
 

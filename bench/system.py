@@ -58,3 +58,10 @@ def markdown_header(info):
         hw = f"{info['cpu']}, {info['cpu_threads']} threads"
     return (f"Hardware: {hw}. torch {info['torch']}, CUDA {info['cuda']}, "
             f"warp {info['warp']}, Python {info['python']}.")
+
+
+def write_text(out, info):
+    """system.txt in a results folder: what the run's numbers were measured on."""
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "system.txt"), "w", encoding="utf-8") as f:
+        f.writelines(f"{k}: {v}\n" for k, v in info.items())
