@@ -187,3 +187,10 @@ def test_cli_works_under_an_ascii_locale(tmp_path):
                           env=env, capture_output=True, cwd=os.path.dirname(os.path.dirname(__file__)))
     assert proc.returncode == 0, proc.stderr.decode(errors="replace")[-2000:]
     assert "\N{DEGREE SIGN}" in (out / "results.md").read_text(encoding="utf-8")
+
+
+@pytest.mark.parametrize("flag, value", [("--limit", "-1"), ("--limit", "0"), ("--batch-size", "0"), ("--size", "7")])
+def test_numeric_options_are_usage_errors(capsys, flag, value):
+    with pytest.raises(SystemExit) as e:
+        evaluate.run(["--baselines", "identity", flag, value])
+    assert e.value.code == 2 and flag in capsys.readouterr().err

@@ -203,3 +203,10 @@ def test_linear_cross_attention_matches_its_formula():
             out[rows, i] = (v[rows] * s).sum(1) / s.sum()
     expected = x + att.o(out.reshape(1, 8, 3, 4))
     torch.testing.assert_close(att(x, ctx), expected)
+
+
+@pytest.mark.parametrize("kwargs, name", [({"n_group": 0}, "n_group"), ({"n_group": -4}, "n_group"),
+                                          ({"n_grid": 0}, "n_grid"), ({"n_grid": 2.5}, "n_grid")])
+def test_bad_sizes_name_the_argument_and_its_range(kwargs, name):
+    with pytest.raises(ValueError, match=f"GAVEEncoder: {name} must be a whole number >= 1"):
+        GAVEEncoder(**kwargs)
