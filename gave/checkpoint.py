@@ -77,7 +77,7 @@ def save_atomic(obj, path):
 def remove_stale_temporaries(folder):
     """The temporaries that a process killed while saving left in `folder` (none of them
     is a checkpoint: the rename never happened)."""
-    for tmp in glob.glob(os.path.join(glob.escape(folder), f"*.pt.tmp-*")):
+    for tmp in glob.glob(os.path.join(glob.escape(folder), "*.pt.tmp-*")):
         os.remove(tmp)
 
 

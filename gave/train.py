@@ -13,6 +13,7 @@ import argparse
 import csv
 import dataclasses
 import os
+import shutil
 import sys
 import time
 import warnings
@@ -25,7 +26,8 @@ from tqdm import tqdm
 
 from .checkpoint import (LAST, build_model, checkpoint_config, load_checkpoint, pick_device,
                          remove_stale_temporaries, save_atomic, training_checkpoint)
-from .config import RESUMABLE, ConfigError, DataConfig, TrainConfig, add_arguments, from_args, given_options
+from .config import (RESUMABLE, ConfigError, DataConfig, TrainConfig, add_arguments, from_args, given_options,
+                     read_file)
 from .data import InMemory, build_dataset
 
 def _step_generator(config, step, rank):
@@ -169,8 +171,8 @@ def train(config, progress=True, dataset=None):
         if not os.path.exists(last):
             raise FileNotFoundError(f"--resume: no checkpoint at {last}")
         ckpt = load_checkpoint(last)
-    elif not config.overwrite and existing_run(config.out) is not None:
-        raise FileExistsError(f"{config.out} holds a checkpoint at step {existing_run(config.out)}: pass --resume to "
+    elif not config.overwrite and (held := existing_run(config.out)) is not None:
+        raise FileExistsError(f"{config.out} holds a checkpoint at step {held}: pass --resume to "
                               f"continue it, --overwrite to start again there, or choose another --out")
     torch.manual_seed(config.seed)  # the same initial weights on every rank
     model = build_model(config).to(device)
@@ -266,8 +268,6 @@ def train(config, progress=True, dataset=None):
 
 def _clear_run(out):
     """--overwrite: the previous run's checkpoint and logs go (only those: other files stay)."""
-    import shutil
-
     for name in (LAST, "log.csv"):
         if os.path.exists(os.path.join(out, name)):
             os.remove(os.path.join(out, name))
@@ -286,8 +286,6 @@ def main(argv=None):
     if config.resume:
         given = dict(given_options(args, TrainConfig), **given_options(args, DataConfig))
         if args.config:
-            from .config import read_file
-
             given = dict(read_file(args.config), **given)
         try:
             config, _ = resumed_config(config, given, "--resume")
