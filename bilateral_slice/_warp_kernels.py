@@ -255,8 +255,8 @@ def backward_grid_kernel(guide: wp.array(dtype=Any, ndim=3), inp: wp.array(dtype
 # ranges ("parts", summed afterwards in a fixed order), of at least _MIN_ROWS_PER_PART
 # rows; the forward splits the groups into chunks. (Measured on an H100, docs/design.md:
 # shorter parts were slower at HDRNet's large footprints; chunks made backward_pixels
-# slower, so it has none.) Warp
-# runs a CPU launch as one loop: there, more threads only cost partial sums.
+# slower, so it has none.) Warp runs a CPU launch as one loop: there, more threads only
+# cost partial sums.
 _GRID_GRAD_THREADS_CUDA = 1 << 19
 _MIN_ROWS_PER_PART = 11
 _PIXEL_THREADS_CUDA = 1 << 20
