@@ -13,6 +13,7 @@ import json
 import os
 import sys
 
+from gave.config import whole_number
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
@@ -41,18 +42,6 @@ def _grids(text):
     raise argparse.ArgumentTypeError(f"expected n_grid values among {N_GRIDS}, e.g. 4, got {text!r}")
 
 
-def _positive_int(least):
-    def parse(text):
-        try:
-            value = int(text)
-        except ValueError:
-            value = None
-        if value is None or value < least:
-            raise argparse.ArgumentTypeError(f"expected a whole number >= {least}, got {text!r}")
-        return value
-    return parse
-
-
 def _parser():
     p = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -69,8 +58,8 @@ def _parser():
                     help="an op_<device>.json of another build on this machine, shown beside this run")
     op.add_argument("--baseline-label", default="baseline",
                     help="what to call the baseline's rows, e.g. the commit it was built from")
-    op.add_argument("--warmup", type=_positive_int(0), default=3)
-    op.add_argument("--repeat", type=_positive_int(1), default=10)
+    op.add_argument("--warmup", type=whole_number(0), default=3)
+    op.add_argument("--repeat", type=whole_number(1), default=10)
     op.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     enc = sub.add_parser("encoder", help="GAVE encoder forward+backward of both views: fused vs reference slicing")
     enc.add_argument("--device", default="cpu")
