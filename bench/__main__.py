@@ -1,8 +1,9 @@
-"""python -m bench op | encoder | sweep [--device cpu|cuda] ...   (see bench/README.md)
+"""python -m bench op | encoder | sweep | evaluate [--device cpu|cuda] ...   (see bench/README.md)
 
-  op       the op, every backend side by side (--configs llt,hdrnet,llt-camera)
-  encoder  the GAVE encoder, fused against materialised slicing
-  sweep    n_grid x n_group at op and encoder level, with plots (--quick)
+  op        the op, every backend side by side (--configs llt,hdrnet,llt-camera)
+  encoder   the GAVE encoder, fused against materialised slicing
+  sweep     n_grid x n_group at op and encoder level, with plots (--quick)
+  evaluate  gave.evaluate of one checkpoint on real held-out pairs, stage by stage
 
 Each prints Markdown and writes it, with the raw numbers as JSON, under
 bench/results/<machine>/ (the card or the CPU).
@@ -15,7 +16,11 @@ import sys
 
 from gave.config import whole_number
 
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results")
+# bench evaluate's defaults: the committed 128x128 GAVE and the shared 7-Scenes frames beside a clone.
+COMMITTED_GAVE = os.path.join(HERE, "..", "results", "comparison-gpu-128px", "gave_7scenes_seed0_fp16.pt")
+SEVEN_SCENES = os.path.join(HERE, "..", "..", "shared", "data", "7scenes-redkitchen")
 
 
 def _sizes(text):
@@ -80,7 +85,54 @@ def _parser():
                          "several runs of parts of one plan are merged")
     sw.add_argument("--stem", default=None,
                     help="file name stem of what --from-json writes (default: the first file's)")
+    ev = sub.add_parser("evaluate", help="gave.evaluate of one checkpoint on real held-out pairs, stage by stage")
+    ev.add_argument("--device", default="cpu")
+    ev.add_argument("--checkpoint", default=COMMITTED_GAVE, help="default: the committed 128x128 GAVE")
+    ev.add_argument("--root", default=SEVEN_SCENES,
+                    help="an RGB-D sequence in the 3DMatch layout (default: the shared 7-Scenes frames)")
+    ev.add_argument("--frames", default="0.7:1", help="the held-out part of the sequence")
+    ev.add_argument("--size", type=whole_number(16), default=128)
+    ev.add_argument("--limit", type=whole_number(1), default=None, help="the first N pairs only")
+    ev.add_argument("--batch-size", type=whole_number(1), default=8)
+    ev.add_argument("--baseline", default=None, metavar="JSON",
+                    help="an evaluate_<device>.json of another checkout on this machine, shown beside this run")
+    ev.add_argument("--baseline-label", default="baseline", help="what to call the baseline, e.g. its commit")
+    ev.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     return p
+
+
+def run_evaluate(args):
+    import torch
+
+    from gave.config import DataConfig
+
+    from . import evaluate, system
+
+    if not os.path.isfile(args.checkpoint):
+        sys.exit(f"bench evaluate: --checkpoint: no file {args.checkpoint}")
+    if not os.path.isdir(args.root):
+        sys.exit(f"bench evaluate: --root: no folder {args.root} (the shared 7-Scenes frames are not beside this clone)")
+    baseline = None
+    if args.baseline:
+        with open(args.baseline, encoding="utf-8") as f:
+            baseline = json.load(f)
+    device = torch.device(args.device)
+    info = system.describe(device)
+    data = DataConfig(dataset="3dmatch", root=args.root, frames=args.frames, size=args.size)
+    result = evaluate.run(args.checkpoint, data, device, args.limit, args.batch_size)
+    result.update(system=info, checkpoint=os.path.relpath(args.checkpoint), frames=args.frames, size=args.size)
+    title = (f"# gave.evaluate, stage by stage ({device.type}): {os.path.basename(args.checkpoint)}, "
+             f"{result['pairs']} pairs of {os.path.basename(os.path.normpath(args.root))} frames {args.frames} "
+             f"at {args.size}x{args.size}, boosted alignment, batch {args.batch_size}")
+    text = [title, "", system.markdown_header(info), "",
+            evaluate.markdown(result, baseline, args.baseline_label), ""]
+    if baseline:
+        result["baseline"] = dict(baseline, label=args.baseline_label)
+    markdown = "\n".join(text)
+    print(markdown)
+    out = args.out or os.path.join(RESULTS, system.machine_slug(info))
+    _write(out, f"evaluate_{device.type}", markdown, result)
+    system.write_text(out, info)
 
 
 def run_sweep(args):
@@ -223,6 +275,8 @@ def main():
         run_encoder(args)
     elif args.command == "sweep":
         run_sweep(args)
+    elif args.command == "evaluate":
+        run_evaluate(args)
 
 
 if __name__ == "__main__":

@@ -4,7 +4,8 @@ GAVE (fusion "llt") against the paper's baselines UR&R (RGB) and UR&R (RGB-D) (U
 encoder on RGB and on RGB-D, gave.urr), and the fusion ablations "concat" (GAVE's encoder
 on RGB-D concatenated at the input), "none" and "affine", each trained unsupervised with
 the same budget and seeds, evaluated by the same code (boosted alignment) on held-out
-pairs of each dataset, with SIFT + RANSAC and the identity pose as rows. Writes per-run
+pairs of each dataset, with SIFT + RANSAC, the identity pose and (where open3d is
+installed) Open3D's odometry and FPFH + RANSAC, each also refined by ICP, as rows. Writes per-run
 records, mean and spread over seeds (Markdown + JSON) and CDF plots of rotation and
 translation errors into --out."""
 
@@ -18,7 +19,7 @@ import time
 import numpy as np
 import torch
 
-from . import evaluate
+from . import evaluate, open3d_baselines
 from .checkpoint import LAST, load_model, pick_device
 from .config import DataConfig, TrainConfig, whole_number
 from .data import InMemory, build_dataset
@@ -172,7 +173,27 @@ def _parser():
     p.add_argument("--limit", type=whole_number(1), default=None, help="evaluate the first N held-out pairs only")
     p.add_argument("--workers", type=whole_number(0), default=0, help="data-loading processes (pairs are loaded once)")
     p.add_argument("--quiet", action="store_true", help="no per-run progress bars")
+    p.add_argument("--baselines", default=None,
+                   help=f"comma-separated rows from {list(BASELINE_ROWS)} ('' for none; default: sift and identity, "
+                        f"and the Open3D ones where open3d is installed)")
     return p
+
+
+# Baselines' rows: --baselines name -> row name.
+BASELINE_ROWS = {"sift": "SIFT + RANSAC", "identity": "identity", **open3d_baselines.LABELS}
+
+
+def baseline_methods(names):
+    """{row name: evaluate() method} of the baselines named (keys of BASELINE_ROWS)."""
+    rows = {}
+    for name in names:
+        if name == "sift":
+            rows[BASELINE_ROWS[name]] = evaluate.sift_method(0)
+        elif name == "identity":
+            rows[BASELINE_ROWS[name]] = evaluate.fixed_pose_method("identity")
+        else:
+            rows[BASELINE_ROWS[name]] = evaluate.open3d_method(name, 0)
+    return rows
 
 
 def run(argv=None):
@@ -193,6 +214,18 @@ def run(argv=None):
         seeds = [int(s) for s in args.seeds.split(",")]
     except ValueError:
         parser.error(f"argument --seeds: expected whole numbers separated by commas, got {args.seeds!r}")
+    if args.baselines is None:
+        baselines = ["sift", "identity"] + (list(open3d_baselines.NAMES) if open3d_baselines.available() else [])
+    else:
+        baselines = [b for b in args.baselines.split(",") if b]
+    unknown = [b for b in baselines if b not in BASELINE_ROWS]
+    if unknown:
+        parser.error(f"argument --baselines: unknown {unknown}; choose from {list(BASELINE_ROWS)}")
+    if any(b in open3d_baselines.NAMES for b in baselines):
+        try:
+            open3d_baselines.require()
+        except ImportError as e:
+            parser.error(f"argument --baselines: {e}")
     device = pick_device(args.device)
     os.makedirs(args.out, exist_ok=True)
     records, per_pair = [], {}
@@ -220,8 +253,7 @@ def run(argv=None):
                 with open(os.path.join(args.out, "runs.json"), "w", encoding="utf-8") as f:  # after every run: nothing lost
                     json.dump(records, f, indent=2)
             per_pair[dataset][METHODS[method][0]] = pooled
-        baselines = {"SIFT + RANSAC": evaluate.sift_method(0), "identity": evaluate.fixed_pose_method("identity")}
-        base = evaluate.evaluate(baselines, test, device, progress=False, per_pair=True)
+        base = evaluate.evaluate(baseline_methods(baselines), test, device, progress=False, per_pair=True)
         for name, res in base.items():
             per_pair[dataset][name] = {k: res["per_pair"][k] for k in ("rotation", "translation")}
             records.append({"dataset": dataset, "method": name, "seed": None,

@@ -1,7 +1,8 @@
 """The main job: python -m gave.demo
 
 A short unsupervised GAVE training on the embedded synthetic dataset, then evaluation on
-held-out synthetic scenes against the identity pose and SIFT + RANSAC, ending with the
+held-out synthetic scenes against the identity pose, SIFT + RANSAC and (where open3d is
+installed) Open3D's RGB-D odometry and FPFH + RANSAC, each also refined by ICP, ending with the
 metric tables and where the checkpoint, logs and tables went. Defaults take a few
 minutes on a 2-core CPU; on a GPU raise --steps and --size."""
 
@@ -9,7 +10,7 @@ import argparse
 import os
 import sys
 
-from . import evaluate
+from . import evaluate, open3d_baselines
 from .checkpoint import LAST, pick_device
 from .config import DataConfig, TrainConfig, whole_number
 from .train import train
@@ -54,15 +55,21 @@ def main(argv=None):
         train(config)
     except FileExistsError as e:
         p.error(f"{e} (the demo: --overwrite)")
-    print("[demo] 2/2 evaluating on held-out synthetic scenes against identity and SIFT + RANSAC",
-          file=sys.stderr)
+    baselines = ["identity", "sift"]
+    try:
+        open3d_baselines.require()
+        baselines += list(open3d_baselines.NAMES)
+    except ImportError as e:
+        print(f"[demo] no Open3D rows: {e}", file=sys.stderr)
+    print("[demo] 2/2 evaluating on held-out synthetic scenes against the identity, SIFT + RANSAC"
+          + (" and Open3D" if len(baselines) > 2 else ""), file=sys.stderr)
     results_dir = os.path.join(args.out, "eval")
     checkpoints = {"GAVE": os.path.join(run, LAST)}
     if args.pretrained:
         checkpoints[PRETRAINED_ROW] = args.pretrained
     device = pick_device(args.device)
     data = DataConfig(dataset="synthetic", split="test", size=args.size, scenes=args.eval_scenes, pairs_per_scene=4)
-    methods = evaluate.methods_for(checkpoints, ["identity", "sift"], device, "boost", seed=args.seed)
+    methods = evaluate.methods_for(checkpoints, baselines, device, "boost", seed=args.seed)
     evaluate.evaluate_and_write(methods, data, device, results_dir,
                                 f"Evaluation on synthetic (test, {{pairs}} pairs, {args.size}x{args.size}, "
                                 f"boost alignment)", seed=args.seed)

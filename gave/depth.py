@@ -10,6 +10,7 @@ WINDOW = 5  # 5x5 neighbourhoods
 SIGMA_SPACE = 8.0
 SIGMA_GREY = 8.0
 CHECK_EVERY = 4  # iterations between host-side checks for remaining holes
+HOLE_BLOCK = 64  # hole pixels are filled in columns of this many (see preprocess_depth)
 
 
 def _spatial_weights(device, dtype):
@@ -48,23 +49,44 @@ def preprocess_depth(depth, rgb, max_iters=None):
         max_iters = math.ceil(max(H, W) / (WINDOW // 2)) + 1
     valid = depth > 0
     s = torch.where(valid, torch.sigmoid(depth), torch.zeros_like(depth))
-    m = valid.to(depth.dtype)
     grey = rgb.mean(1, keepdim=True)
     # Weights of the grey differences do not change between rounds: compute them once.
     grey_n = _neighbours(grey)
     w = _spatial_weights(depth.device, depth.dtype) * torch.exp(
         -(grey_n - grey.reshape(B, 1, H * W)).abs() / SIGMA_GREY)
-    filled_before = None
+    # Only holes change, so each round reads the windows of the holes alone: (25, holes)
+    # gathers from the zero-padded images (the zeros outside, as unfold's), summed over
+    # the taps as whole-image rounds sum them (a (25, n) sum over its first dimension, n a
+    # multiple of HOLE_BLOCK: no remainder, whose sum torch orders differently), so that
+    # both give the same bits where the image's pixel count is such a multiple too.
+    holes = (~valid).flatten().nonzero()[:, 0]
+    if len(holes) == 0:
+        return 2 * s - 1
+    count = len(holes)
+    r, P = WINDOW // 2, (H + 2 * (WINDOW // 2)) * (W + 2 * (WINDOW // 2))
+    b, y, x = holes // (H * W), holes % (H * W) // W, holes % W
+    ky, kx = torch.meshgrid(torch.arange(WINDOW, device=depth.device), torch.arange(WINDOW, device=depth.device),
+                            indexing="ij")
+    centre = b * P + (y + r) * (W + 2 * r) + x + r
+    window = centre + ((ky.reshape(-1, 1) - r) * (W + 2 * r) + kx.reshape(-1, 1) - r)  # (25, holes)
+    w = w.transpose(0, 1).reshape(WINDOW * WINDOW, -1)[:, holes]
+    # Padding columns read the padded image's first (zero) pixel with weight 0: never filled.
+    extra = -count % HOLE_BLOCK
+    centre, window, w = F.pad(centre, (0, extra)), F.pad(window, (0, extra)), F.pad(w, (0, extra))
+    s = F.pad(s, (r, r, r, r)).flatten()
+    m = F.pad(valid.to(depth.dtype), (r, r, r, r)).flatten()
+    tiny = torch.finfo(depth.dtype).tiny
+    left_before = None
     for it in range(max_iters):
         if it % CHECK_EVERY == 0:
-            filled = m.sum()
-            # One host sync every few rounds: stop when done or stuck.
-            if bool(filled == m.numel()) or (filled_before is not None and bool(filled == filled_before)):
+            left = int((m[centre[:count]] == 0).sum())  # one host sync every few rounds: stop when done or stuck
+            if left == 0 or left == left_before:
                 break
-            filled_before = filled
-        num = (w * _neighbours(s)).sum(1).reshape(B, 1, H, W)
-        den = (w * _neighbours(m)).sum(1).reshape(B, 1, H, W)
-        new = (m == 0) & (den > 0)
-        s = torch.where(new, num / den.clamp_min(torch.finfo(den.dtype).tiny), s)
-        m = torch.where(new, torch.ones_like(m), m)
+            left_before = left
+        num = (w * s[window]).sum(0)
+        den = (w * m[window]).sum(0)
+        new = (m[centre] == 0) & (den > 0)
+        s[centre] = torch.where(new, num / den.clamp_min(tiny), s[centre])
+        m[centre] = torch.where(new, torch.ones_like(den), m[centre])
+    s = s.reshape(B, 1, H + 2 * r, W + 2 * r)[:, :, r:-r, r:-r]
     return 2 * s - 1

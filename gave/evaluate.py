@@ -1,7 +1,7 @@
 """Evaluation: python -m gave.evaluate --checkpoint runs/gave/last.pt --baselines identity,sift
 
 Every method (trained checkpoints, the authors' released GAVE checkpoints, and the
-identity, oracle and SIFT + RANSAC baselines) runs on the same pairs; prints the
+identity, oracle, SIFT + RANSAC and Open3D baselines) runs on the same pairs; prints the
 paper's Table 1 (pose and Chamfer accuracies and errors) and Table 2 (feature match
 recall, correspondence accuracy) layouts as Markdown and writes them as JSON and CSV."""
 
@@ -15,7 +15,7 @@ import torch
 from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
-from . import metrics
+from . import metrics, open3d_baselines
 from .checkpoint import CheckpointError, load_model, pick_device
 from .config import DataConfig, add_options, data_from_args, whole_number
 from .data import build_dataset
@@ -23,7 +23,8 @@ from .geometry import backproject
 from .pipeline import ALIGNMENTS
 from .sift import ransac_rigid, sift_matches
 
-BASELINES = ("identity", "oracle", "sift")
+BASELINES = ("identity", "oracle", "sift") + open3d_baselines.NAMES
+OPEN3D_RESOLUTIONS = ("eval", "full")
 # What evaluation reads by default: held-out synthetic scenes.
 EVAL_DATA = DataConfig(split="test", scenes=16, pairs_per_scene=4)
 
@@ -77,6 +78,18 @@ def sift_method(seed):
             Rts.append(ransac_rigid(p0, p1, generator=g).to(b["Rt"].device))
             matches.append((p0, p1, uv1))
         return torch.stack(Rts), matches
+    return method
+
+
+def open3d_method(name, seed, resolution="eval"):
+    """An Open3D baseline (gave.open3d_baselines.NAMES) as an evaluate() method, on the pairs
+    at the evaluation size or (resolution "full") at the frames' own resolution."""
+    def method(b, batch_index):
+        pairs = b["full"] if resolution == "full" else b
+        Rts = [torch.from_numpy(open3d_baselines.register(
+            name, pairs["rgb0"][k], pairs["depth0"][k], pairs["rgb1"][k], pairs["depth1"][k], pairs["K"][k],
+            seed + batch_index * 1000 + k)) for k in range(b["Rt"].shape[0])]
+        return torch.stack(Rts), None
     return method
 
 
@@ -197,6 +210,8 @@ def _parser():
     p.add_argument("--checkpoint", action="append", default=[],
                    help="a gave.train checkpoint or a released GAVE .pkl; NAME=PATH names its row (repeatable)")
     p.add_argument("--baselines", default="identity,sift", help=f"comma-separated, from {BASELINES} ('' for none)")
+    p.add_argument("--open3d-resolution", choices=OPEN3D_RESOLUTIONS, default="eval",
+                   help="the Open3D baselines' frames: at the evaluation size (default) or the frames' own (full)")
     add_options(p, DataConfig, EVAL_DATA)
     p.add_argument("--limit", type=whole_number(1), default=None, help="evaluate the first N pairs only")
     p.add_argument("--batch-size", type=whole_number(1), default=8)
@@ -211,21 +226,30 @@ def _parser():
     return p
 
 
-def methods_for(checkpoints, baselines, device, alignment="boost", backend="auto", seed=0):
-    """{row name: method} of checkpoints ({name: path}) and baselines (names of BASELINES)."""
+def methods_for(checkpoints, baselines, device, alignment="boost", backend="auto", seed=0, open3d_resolution="eval"):
+    """{row name: method} of checkpoints ({name: path}) and baselines (names of BASELINES);
+    an Open3D baseline at the frames' own resolution gets the row "NAME (full resolution)"."""
     unknown = [b for b in baselines if b not in BASELINES]
     if unknown:
         raise ValueError(f"unknown baselines {unknown}; choose from {BASELINES}")
+    if open3d_resolution not in OPEN3D_RESOLUTIONS:
+        raise ValueError(f"open3d_resolution must be one of {OPEN3D_RESOLUTIONS}, got {open3d_resolution!r}")
     methods = {name: ModelMethod(load_model(path, backend).to(device), alignment, seed)
                for name, path in checkpoints.items()}
     for b in baselines:
-        methods[b] = sift_method(seed) if b == "sift" else fixed_pose_method(b)
+        if b in open3d_baselines.NAMES:
+            open3d_baselines.require()
+            name = b if open3d_resolution == "eval" else f"{b} (full resolution)"
+            methods[name] = open3d_method(b, seed, open3d_resolution)
+        else:
+            methods[b] = sift_method(seed) if b == "sift" else fixed_pose_method(b)
     return methods
 
 
-def evaluate_and_write(methods, data, device, out, title, seed=0, limit=None, batch_size=8):
-    """Every method on the pairs `data` names; the tables printed and written to `out`."""
-    dataset = build_dataset(data, seed=seed)
+def evaluate_and_write(methods, data, device, out, title, seed=0, limit=None, batch_size=8, full_resolution=False):
+    """Every method on the pairs `data` names; the tables printed and written to `out`.
+    full_resolution: the items also hold the pairs at the frames' own resolution."""
+    dataset = build_dataset(data, seed=seed, full_resolution=full_resolution)
     if limit:
         dataset = Subset(dataset, range(min(limit, len(dataset))))
     results = evaluate(methods, dataset, device, batch_size)
@@ -249,14 +273,18 @@ def run(argv=None):
         if not os.path.isfile(path):
             parser.error(f"--checkpoint: no file {path}")
         checkpoints[name or os.path.basename(os.path.dirname(os.path.abspath(path))) or path] = path
+    full = args.open3d_resolution == "full" and any(b in open3d_baselines.NAMES for b in baselines)
+    if full and data.dataset == "synthetic":
+        parser.error("--open3d-resolution full: the synthetic pairs exist at the evaluation size only")
     device = pick_device(args.device)
     try:
-        methods = methods_for(checkpoints, baselines, device, args.alignment, args.backend, args.seed)
-    except (CheckpointError, ValueError) as e:
+        methods = methods_for(checkpoints, baselines, device, args.alignment, args.backend, args.seed,
+                              args.open3d_resolution)
+    except (CheckpointError, ValueError, ImportError) as e:
         parser.error(str(e))
     title = (f"Evaluation on {data.dataset} ({data.split}, {{pairs}} pairs, {data.size}x{data.size}, "
              f"{args.alignment} alignment)")
-    return evaluate_and_write(methods, data, device, args.out, title, args.seed, args.limit, args.batch_size)
+    return evaluate_and_write(methods, data, device, args.out, title, args.seed, args.limit, args.batch_size, full)
 
 
 def main(argv=None):

@@ -1,10 +1,13 @@
 """Smoke tests of the benchmark code paths (tiny sizes, one repeat): they must run and
 report every available backend; the numbers themselves come from bench/ runs."""
 
+import os
+
 import pytest
 import torch
 
 from bench import configs, measure, op
+from bench import evaluate as bench_evaluate
 from bilateral_slice import available_backends
 
 
@@ -80,3 +83,34 @@ def test_sweep_refuses_malformed_parts(flag, value):
     run = subprocess.run([sys.executable, "-m", "bench", "sweep", flag, value], capture_output=True,
                          text=True, timeout=120)
     assert run.returncode != 0 and f"{flag}: expected" in run.stderr
+
+
+SHARED_7SCENES = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "7scenes-redkitchen")
+
+
+@pytest.mark.skipif(not os.path.isdir(SHARED_7SCENES), reason=f"the shared 7-Scenes frames are not at {SHARED_7SCENES}")
+def test_evaluate_benchmark_splits_the_wall_time_into_stages(tmp_path):
+    """Two real pairs through gave.evaluate: every stage took time, the stages add up to the
+    wall time, and a run beside itself as its baseline reports the same metrics."""
+    import json
+    import subprocess
+    import sys
+
+    argv = [sys.executable, "-m", "bench", "evaluate", "--limit", "2", "--batch-size", "2"]
+    subprocess.run(argv + ["--out", str(tmp_path / "a")], check=True, capture_output=True)
+    first = json.loads((tmp_path / "a" / "evaluate_cpu.json").read_text())
+    assert first["pairs"] == 2 and set(first["stages"]) == set(bench_evaluate.STAGES)
+    assert all(first["stages"][k] > 0 for k in bench_evaluate.STAGES if k != "other")
+    assert sum(first["stages"].values()) == pytest.approx(first["wall_s"])
+    out = subprocess.run(argv + ["--out", str(tmp_path / "b"), "--baseline", str(tmp_path / "a" / "evaluate_cpu.json"),
+                                 "--baseline-label", "first"], check=True, capture_output=True, text=True).stdout
+    assert "same numbers as first's" in out and "| correspondences (k-NN) |" in out
+
+
+def test_evaluate_benchmark_names_a_missing_checkpoint(tmp_path):
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "bench", "evaluate", "--checkpoint", str(tmp_path / "none.pt")],
+                          capture_output=True, text=True)
+    assert proc.returncode != 0 and "--checkpoint: no file" in proc.stderr

@@ -15,7 +15,8 @@ def test_toy_comparison_writes_tables_records_and_cdf_plot(tmp_path):
     out = str(tmp_path / "out")
     table, verdict = compare.run(["--datasets", "synthetic", "--methods", "gave,urr-rgb,urr-rgbd", "--seeds", "0,1",
                                    "--steps", "1", "--batch-size", "2", "--size", "32", "--limit", "8", "--device", "cpu",
-                                   "--runs", str(tmp_path / "runs"), "--out", out, "--quiet"])
+                                   "--runs", str(tmp_path / "runs"), "--out", out, "--quiet",
+                                   "--baselines", "sift,identity"])
     rows = table["synthetic"]
     assert set(rows) == {"GAVE", "UR&R (RGB)", "UR&R (RGB-D)", "SIFT + RANSAC", "identity"}
     assert rows["GAVE"]["seeds"] == 2 and rows["identity"]["seeds"] == 1
@@ -41,7 +42,7 @@ def test_the_paper_baseline_and_the_concat_ablation_are_different_models(tmp_pat
 def test_a_rerun_does_not_overwrite_the_runs_unasked(tmp_path):
     argv = ["--datasets", "synthetic", "--methods", "gave", "--seeds", "0", "--steps", "1", "--batch-size", "2",
             "--size", "32", "--limit", "2", "--device", "cpu", "--runs", str(tmp_path / "runs"), "--out",
-            str(tmp_path / "out"), "--quiet"]
+            str(tmp_path / "out"), "--quiet", "--baselines", "identity"]
     compare.run(argv)
     with pytest.raises(FileExistsError, match="holds a checkpoint"):
         compare.run(argv)
@@ -51,3 +52,9 @@ def test_a_rerun_does_not_overwrite_the_runs_unasked(tmp_path):
 def test_unknown_method_is_refused():
     with pytest.raises(SystemExit, match="unknown"):
         compare.run(["--methods", "gave,resnet", "--datasets", "synthetic"])
+
+
+def test_unknown_baseline_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as e:
+        compare.run(["--datasets", "synthetic", "--baselines", "sift,icp"])
+    assert e.value.code == 2 and "unknown ['icp']" in capsys.readouterr().err

@@ -1,5 +1,6 @@
 """The GAVE encoder, its depth preprocessing and the released-checkpoint loader."""
 
+import math
 import sys
 import types
 
@@ -9,6 +10,7 @@ import torch.nn.functional as F
 
 from gave import FUSIONS, GAVEEncoder, load_released_encoder, preprocess_depth
 from gave.checkpoint import read_released
+from gave.depth import CHECK_EVERY, SIGMA_GREY, WINDOW, _neighbours, _spatial_weights
 
 
 def _inputs(B=2, H=24, W=32, seed=0):
@@ -210,3 +212,47 @@ def test_linear_cross_attention_matches_its_formula():
 def test_bad_sizes_name_the_argument_and_its_range(kwargs, name):
     with pytest.raises(ValueError, match=f"GAVEEncoder: {name} must be a whole number >= 1"):
         GAVEEncoder(**kwargs)
+
+
+def whole_image_preprocess_depth(depth, rgb, max_iters=None):
+    """The oracle: the hole filling as its docstring states it, every round over the whole
+    image (5x5 unfolds of the image, its mask and its grey values)."""
+    B, _, H, W = depth.shape
+    max_iters = math.ceil(max(H, W) / (WINDOW // 2)) + 1 if max_iters is None else max_iters
+    valid = depth > 0
+    s = torch.where(valid, torch.sigmoid(depth), torch.zeros_like(depth))
+    m = valid.to(depth.dtype)
+    grey = rgb.mean(1, keepdim=True)
+    w = _spatial_weights(depth.device, depth.dtype) * torch.exp(
+        -(_neighbours(grey) - grey.reshape(B, 1, H * W)).abs() / SIGMA_GREY)
+    filled_before = None
+    for it in range(max_iters):
+        if it % CHECK_EVERY == 0:
+            filled = m.sum()
+            if bool(filled == m.numel()) or (filled_before is not None and bool(filled == filled_before)):
+                break
+            filled_before = filled
+        num = (w * _neighbours(s)).sum(1).reshape(B, 1, H, W)
+        den = (w * _neighbours(m)).sum(1).reshape(B, 1, H, W)
+        new = (m == 0) & (den > 0)
+        s = torch.where(new, num / den.clamp_min(torch.finfo(den.dtype).tiny), s)
+        m = torch.where(new, torch.ones_like(m), m)
+    return 2 * s - 1
+
+
+@pytest.mark.parametrize("holes", [0.05, 0.3, 0.9, 0.995])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("max_iters", [None, 3])
+def test_hole_filling_gives_the_bits_of_whole_image_rounds(holes, dtype, max_iters):
+    """Random holes and large blank regions (some out of every valid pixel's reach), on
+    images whose pixel count is a multiple of HOLE_BLOCK (as 128x128 and 480x640 are;
+    elsewhere torch sums the whole image's last few pixels in another order)."""
+    g = torch.Generator().manual_seed(int(holes * 1000))
+    B, H, W = 3, 36, 48
+    depth = (torch.rand(B, 1, H, W, generator=g, dtype=dtype) * 4 + 0.2)
+    depth[torch.rand(B, 1, H, W, generator=g, dtype=dtype) < holes] = 0
+    depth[0, :, :20, :30] = 0
+    depth[2] = 0  # a view without depth: nothing can be filled
+    rgb = torch.rand(B, 3, H, W, generator=g, dtype=dtype) * 2 - 1
+    out = preprocess_depth(depth, rgb, max_iters)
+    assert torch.equal(out, whole_image_preprocess_depth(depth, rgb, max_iters))

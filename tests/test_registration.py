@@ -1,16 +1,25 @@
 """UR&R registration layers: correspondences, alignment, metrics."""
 
 import math
+import os
 
 import pytest
 import torch
 import torch.nn.functional as F
 
 from gave.alignment import correspondence_loss, randomized_procrustes, weighted_procrustes
-from gave.correspondence import correspondences, knn2, ratio_weight
+from gave.checkpoint import load_model
+from gave.config import DataConfig
+from gave.correspondence import correspondences, knn2, ratio_weight, top2
+from gave.data import build_dataset
 from gave.geometry import backproject, compose, invert, project, transform
 from gave.metrics import (chamfer, correspondence_accuracy, feature_match_recall, rotation_error,
                           summary, translation_error)
+
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SHARED_7SCENES = os.path.join(HERE, "..", "..", "shared", "data", "7scenes-redkitchen")
+COMMITTED_GAVE = os.path.join(HERE, "..", "results", "comparison-gpu-128px", "gave_7scenes_seed0_fp16.pt")
 
 
 def random_pose(B, generator, angle=0.5, shift=0.5):
@@ -24,17 +33,77 @@ def random_pose(B, generator, angle=0.5, shift=0.5):
     return torch.cat([R, t], -1)
 
 
-def test_knn2_matches_brute_force_and_respects_validity():
-    g = torch.Generator().manual_seed(0)
+def brute_force_knn2(q, r, valid=None):
+    """The oracle: every similarity (the same GEMM and bias as knn2), sorted stably, so
+    that of equal similarities the lower reference index comes first."""
+    bias = torch.zeros(r.shape[0], 1, r.shape[1]) if valid is None else (~valid[:, None]).float() * -4.0
+    full = torch.baddbmm(bias, q, r.transpose(1, 2))
+    return full.sort(dim=-1, descending=True, stable=True).indices[..., :2], full
+
+
+@pytest.mark.parametrize("M", [2, 3, 63, 64, 65, 200, 1000])
+@pytest.mark.parametrize("chunk", [None, 1, 64])
+def test_knn2_matches_brute_force_and_respects_validity(M, chunk):
+    g = torch.Generator().manual_seed(M)
     q = F.normalize(torch.randn(2, 300, 8, generator=g), dim=-1)
-    r = F.normalize(torch.randn(2, 200, 8, generator=g), dim=-1)
-    valid = torch.rand(2, 200, generator=g) > 0.3
-    sim, idx = knn2(q, r, valid, chunk=64)
-    full = (q @ r.transpose(1, 2)).masked_fill(~valid[:, None], -2)
-    expected = full.topk(2, dim=-1)
-    torch.testing.assert_close(sim, expected.values)
-    assert torch.equal(idx, expected.indices)
+    r = F.normalize(torch.randn(2, M, 8, generator=g), dim=-1)
+    valid = torch.rand(2, M, generator=g) > 0.3
+    valid[:, :2] = True
+    sim, idx = knn2(q, r, valid, chunk=chunk)
+    expected, full = brute_force_knn2(q, r, valid)
+    assert torch.equal(idx, expected)
+    # Without ties, the same indices as a top-k over every similarity (what knn2 used to take).
+    assert torch.equal(idx, full.topk(2, dim=-1).indices)
+    torch.testing.assert_close(sim, full.gather(-1, idx), rtol=0, atol=1e-6)
     assert valid.gather(1, idx[..., 0]).all()
+
+
+@pytest.mark.parametrize("M", [2, 64, 130, 1000])
+def test_knn2_breaks_ties_by_the_lower_reference_index(M):
+    """Equal similarities from repeated reference features, within one tile of the search
+    and across tiles: the lower index is the best, the next equal one the runner-up."""
+    g = torch.Generator().manual_seed(M)
+    r = F.normalize(torch.randn(1, M, 4, generator=g), dim=-1)
+    copies = torch.randint(M, (M // 2 + 1,), generator=g)
+    r[0, torch.randperm(M, generator=g)[:len(copies)]] = r[0, copies]
+    q = r[:, torch.randint(M, (200,), generator=g)]  # every query has an exact match, often two
+    sim, idx = knn2(q, r)
+    expected, _ = brute_force_knn2(q, r)
+    assert torch.equal(idx, expected)
+    assert (idx[..., 0] < idx[..., 1])[sim[..., 0] == sim[..., 1]].all()
+    torch.testing.assert_close(sim[..., 0], torch.ones(1, 200), rtol=0, atol=1e-6)
+
+
+def test_top2_needs_two_values():
+    with pytest.raises(ValueError, match="at least 2"):
+        top2(torch.zeros(3, 1))
+
+
+@pytest.mark.skipif(not os.path.isdir(SHARED_7SCENES), reason=f"no 7-Scenes frames at {SHARED_7SCENES}")
+def test_knn2_gives_a_full_top_k_s_matches_and_weights_on_real_features():
+    """The committed GAVE's features of a real held-out pair (128x128: 16k x 16k
+    similarities) against a top-k over every similarity, as knn2 took them before its
+    top-2 pass: the same matches, except where similarities are exactly equal (a top-k
+    orders those as it happens to; knn2 puts the lower index first), and the same
+    similarities and correspondence weights everywhere."""
+    item = build_dataset(DataConfig(dataset="3dmatch", root=SHARED_7SCENES, frames="0.7:1"))[0]
+    model = load_model(COMMITTED_GAVE).eval()
+    with torch.no_grad():
+        feats = [F.normalize(model.features(item[f"rgb{k}"][None], item[f"depth{k}"][None]).flatten(2)
+                             .transpose(1, 2), dim=-1) for k in (0, 1)]
+    valid = [(item[f"depth{k}"] > 0).flatten()[None] for k in (0, 1)]
+    for q, r, v in ((feats[0], feats[1], valid[1]), (feats[1], feats[0], valid[0])):
+        sim, idx = knn2(q, r, v)
+        bias = (~v[:, None]).float() * -4.0
+        full = torch.cat([torch.baddbmm(bias, q[:, i:i + 4096], r.transpose(1, 2)) for i in range(0, q.shape[1], 4096)], 1)
+        old = full.topk(3, dim=-1)
+        assert torch.equal(full.gather(-1, idx), old.values[..., :2])
+        differ = (idx != old.indices[..., :2]).any(-1)
+        tied = (old.values[..., 0] == old.values[..., 1]) | (old.values[..., 1] == old.values[..., 2])
+        assert not (differ & ~tied).any() and differ.sum() <= 10
+        old_sim = (q[:, :, None] * r.gather(1, old.indices[..., :2].reshape(1, -1, 1).expand(-1, -1, 32))
+                   .reshape(1, -1, 2, 32)).sum(-1)
+        torch.testing.assert_close(ratio_weight(sim), ratio_weight(old_sim), rtol=0, atol=1e-6)
 
 
 def test_ratio_weight_is_one_minus_squared_distance_ratio():

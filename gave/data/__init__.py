@@ -28,10 +28,13 @@ def parse_range(text):
     return a, b
 
 
-def build_dataset(data, seed=0):
+def build_dataset(data, seed=0, full_resolution=False):
     """A torch Dataset of RGB-D pairs (items as gave.data.pairs.make_item returns) of the
-    pairs a gave.config.DataConfig names; seed: the synthetic scenes'."""
+    pairs a gave.config.DataConfig names; seed: the synthetic scenes'. full_resolution:
+    recorded frames' items also hold the pair at its own resolution (FramePairs)."""
     if data.dataset == "synthetic":
+        if full_resolution:
+            raise ValueError("the synthetic pairs exist at the evaluation size only: no full resolution")
         return SyntheticPairs(data.scenes, data.pairs_per_scene, data.size, seed, data.split)
     if data.dataset not in DATASETS:
         raise ValueError(f"dataset must be one of {DATASETS}, got {data.dataset!r}")
@@ -51,7 +54,7 @@ def build_dataset(data, seed=0):
             K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
         seqs = tum(data.root, K)
     return FramePairs(frame_range(seqs, start, stop), data.spacing, data.size, source=f"{data.dataset} at {data.root}",
-                      skip_invalid=data.skip_invalid)
+                      skip_invalid=data.skip_invalid, full_resolution=full_resolution)
 
 
 __all__ = ["DATASETS", "DataError", "Frame", "FramePairs", "InMemory", "SyntheticPairs", "build_dataset",

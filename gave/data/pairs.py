@@ -45,7 +45,8 @@ def resize_crop(rgb, depth, K, size):
 
 
 def load_frame(frame, size):
-    """(rgb (3, S, S) in [-1, 1], depth (1, S, S) metres, K (3, 3)) of one Frame."""
+    """(rgb (3, S, S) in [-1, 1], depth (1, S, S) metres, K (3, 3)) of one Frame; with size
+    None at the depth's own resolution (H, W), uncropped."""
     rgb = read_color(frame.color)
     depth = read_depth(frame.depth, frame.depth_scale)
     if rgb.shape[:2] != depth.shape:
@@ -61,7 +62,8 @@ def load_frame(frame, size):
         rgb = np.asarray(Image.fromarray(rgb).resize(depth.shape[::-1], Image.BILINEAR))
     else:
         K = frame.K
-    rgb, depth, K = resize_crop(rgb, depth, K, size)
+    if size is not None:
+        rgb, depth, K = resize_crop(rgb, depth, K, size)
     rgb = torch.tensor(rgb, dtype=torch.float32).permute(2, 0, 1) / 127.5 - 1
     return rgb, torch.tensor(depth, dtype=torch.float32)[None], K
 
@@ -85,13 +87,15 @@ class FramePairs(torch.utils.data.Dataset):
     """Pairs of every sequence (a list of Frame lists) at `spacing` frames. A pair whose
     frames lack valid depth (MIN_VALID_DEPTH) is a DataError naming its frames when it is
     loaded; with skip_invalid, such pairs are found up front (every frame's depth is read
-    once), left out and counted (self.skipped)."""
+    once), left out and counted (self.skipped). With full_resolution, each item also holds
+    the pair at the frames' own resolution under "full" (rgb0, depth0, rgb1, depth1, K), for
+    the baselines that can use it."""
 
     def __init__(self, sequences, spacing=DEFAULT_SPACING, size=DEFAULT_SIZE, source="dataset",
-                 skip_invalid=False):
+                 skip_invalid=False, full_resolution=False):
         if spacing < 1:
             raise ValueError(f"FramePairs: spacing must be >= 1, got {spacing}")
-        self.size = size
+        self.size, self.full_resolution = size, full_resolution
         self.pairs = [(seq[i], seq[j]) for seq in sequences for i, j in pair_indices(seq, spacing)]
         if not self.pairs:
             n = sum(len(s) for s in sequences)
@@ -123,5 +127,10 @@ class FramePairs(torch.utils.data.Dataset):
                 raise DataError(f"{f.depth}: depth at {float((d > 0).float().mean()):.1%} of the pixels, fewer than "
                                 f"the {MIN_VALID_DEPTH:.0%} a pair ({f0.depth} and {f1.depth}) needs to register; "
                                 f"fix the data or skip such pairs (--skip-invalid)")
-        return make_item((rgb0, rgb1), (d0, d1), K, (f0.pose, f1.pose),
+        item = make_item((rgb0, rgb1), (d0, d1), K, (f0.pose, f1.pose),
                          f"{os.path.dirname(f0.color)}:{f0.number}->{f1.number}")
+        if self.full_resolution:
+            (rgb0, d0, K), (rgb1, d1, _) = load_frame(f0, None), load_frame(f1, None)
+            item["full"] = {"rgb0": rgb0, "depth0": d0, "rgb1": rgb1, "depth1": d1,
+                            "K": torch.tensor(K, dtype=torch.float32)}
+        return item
