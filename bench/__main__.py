@@ -120,7 +120,8 @@ def run_evaluate(args):
     info = system.describe(device)
     data = DataConfig(dataset="3dmatch", root=args.root, frames=args.frames, size=args.size)
     result = evaluate.run(args.checkpoint, data, device, args.limit, args.batch_size)
-    result.update(system=info, checkpoint=os.path.relpath(args.checkpoint), frames=args.frames, size=args.size)
+    result.update(system=info, checkpoint=os.path.relpath(args.checkpoint, os.path.join(HERE, "..")),
+                  frames=args.frames, size=args.size)
     title = (f"# gave.evaluate, stage by stage ({device.type}): {os.path.basename(args.checkpoint)}, "
              f"{result['pairs']} pairs of {os.path.basename(os.path.normpath(args.root))} frames {args.frames} "
              f"at {args.size}x{args.size}, boosted alignment, batch {args.batch_size}")

@@ -86,7 +86,7 @@ def open3d_method(name, seed, resolution="eval"):
     at the evaluation size or (resolution "full") at the frames' own resolution."""
     def method(b, batch_index):
         pairs = b["full"] if resolution == "full" else b
-        Rts = [torch.from_numpy(open3d_baselines.register(
+        Rts = [torch.tensor(open3d_baselines.register(
             name, pairs["rgb0"][k], pairs["depth0"][k], pairs["rgb1"][k], pairs["depth1"][k], pairs["K"][k],
             seed + batch_index * 1000 + k)) for k in range(b["Rt"].shape[0])]
         return torch.stack(Rts), None

@@ -95,15 +95,20 @@ def fpfh_ransac(p0, p1, seed=0):
 
 
 def icp_refine(p0, p1, Rt):
-    """Point-to-plane ICP of view 0's points onto view 1's, from the pose Rt (3, 4)."""
+    """Point-to-plane ICP of view 0's points onto view 1's, from the pose Rt (3, 4). A
+    refinement that ends with no pair of points within ICP_DISTANCE (Open3D's fitness 0)
+    has slid off the surfaces, as point-to-plane can along the walls of a box-like room
+    (then to kilometres away): the pose it started from is kept."""
     o3d = require()
     reg = o3d.pipelines.registration
     init = np.eye(4)
     init[:3] = Rt
     source, target = _cloud(p0, ICP_VOXEL), _cloud(p1, ICP_VOXEL)
     if min(len(source.points), len(target.points)) < 3:
-        return np.asarray(Rt)
+        return np.asarray(Rt, dtype=np.float64)
     result = reg.registration_icp(source, target, ICP_DISTANCE, init, reg.TransformationEstimationPointToPlane())
+    if result.fitness == 0:
+        return np.asarray(Rt, dtype=np.float64)
     return np.asarray(result.transformation)[:3]
 
 

@@ -59,6 +59,30 @@ def test_fpfh_ransac_is_a_coarse_global_registration_that_icp_refines():
     assert refined[0] < coarse[0] and refined[1] < coarse[1], (refined, coarse)
 
 
+def test_an_icp_that_slides_off_the_surfaces_keeps_its_starting_pose():
+    """A synthetic room at 64x64 from FPFH + RANSAC's pose: Open3D's point-to-plane ICP
+    slides along the walls until no point pair is left (kilometres away); the refinement
+    returns the pose it started from instead."""
+    from gave.data import SyntheticPairs
+    from gave.geometry import backproject
+
+    o3d = open3d_baselines.require()
+    reg = o3d.pipelines.registration
+    item = SyntheticPairs(12, 4, 64, 0, "test")[3]
+    p0, p1 = (backproject(item[f"depth{k}"][None].double(), item["K"][None].double())[0]
+              [item[f"depth{k}"].flatten() > 0].numpy() for k in (0, 1))
+    start = open3d_baselines.fpfh_ransac(p0, p1)
+    init = np.eye(4)
+    init[:3] = start
+    raw = reg.registration_icp(open3d_baselines._cloud(p0, open3d_baselines.ICP_VOXEL),
+                               open3d_baselines._cloud(p1, open3d_baselines.ICP_VOXEL), open3d_baselines.ICP_DISTANCE,
+                               init, reg.TransformationEstimationPointToPlane())
+    if raw.fitness > 0:
+        pytest.skip("this Open3D's ICP does not slide off on this pair")
+    assert np.abs(np.asarray(raw.transformation)[:3, 3]).max() > 100  # metres
+    np.testing.assert_array_equal(open3d_baselines.icp_refine(p0, p1, start), start)
+
+
 @needs_7scenes
 def test_the_baselines_are_repeatable():
     """RANSAC's draws follow the seed exactly; the odometry's and ICP's parallel sums in
