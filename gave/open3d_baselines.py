@@ -84,7 +84,7 @@ def fpfh_ransac(p0, p1, seed=0):
         return np.eye(4)[:3]
     feats = [reg.compute_fpfh_feature(c, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * VOXEL, max_nn=100))
              for c in clouds]
-    o3d.utility.random.seed(seed)
+    o3d.utility.random.seed(seed)  # RANSAC runs on several threads: a run may still differ on a pair or two
     distance = 1.5 * VOXEL
     result = reg.registration_ransac_based_on_feature_matching(
         clouds[0], clouds[1], feats[0], feats[1], True, distance,

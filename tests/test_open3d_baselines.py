@@ -84,15 +84,14 @@ def test_an_icp_that_slides_off_the_surfaces_keeps_its_starting_pose():
 
 
 @needs_7scenes
-def test_the_baselines_are_repeatable():
-    """RANSAC's draws follow the seed exactly; the odometry's and ICP's parallel sums in
-    Open3D vary in the last bits (1e-16) from run to run, far below the tables' digits."""
+def test_odometry_and_icp_are_repeatable():
+    """Open3D's odometry and ICP repeat to the last bits but for its parallel sums (1e-16),
+    far below the tables' digits. (Its RANSAC runs on several threads and, seeded alike,
+    has differed between two runs of the demo on one of 48 pairs: not tested here.)"""
     item = build_dataset(DataConfig(dataset="3dmatch", root=SHARED_7SCENES, frames="0.7:1"))[1]
     pair = (item["rgb0"], item["depth0"], item["rgb1"], item["depth1"], item["K"])
-    for name in open3d_baselines.NAMES:
+    for name in ("o3d-odometry", "o3d-odometry+icp"):
         first, again = (open3d_baselines.register(name, *pair, seed=3) for _ in range(2))
-        if name == "o3d-fpfh":
-            assert (first == again).all()
         np.testing.assert_allclose(first, again, rtol=0, atol=1e-12)
 
 
