@@ -63,7 +63,8 @@ def preprocess_depth(depth, rgb, max_iters=None):
     if len(holes) == 0:
         return 2 * s - 1
     count = len(holes)
-    r, P = WINDOW // 2, (H + 2 * (WINDOW // 2)) * (W + 2 * (WINDOW // 2))
+    r = WINDOW // 2
+    P = (H + 2 * r) * (W + 2 * r)  # pixels of one zero-padded image
     b, y, x = holes // (H * W), holes % (H * W) // W, holes % W
     ky, kx = torch.meshgrid(torch.arange(WINDOW, device=depth.device), torch.arange(WINDOW, device=depth.device),
                             indexing="ij")

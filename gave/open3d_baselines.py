@@ -9,6 +9,8 @@ global registration tutorial, in metres."""
 
 import numpy as np
 
+from .geometry import backproject
+
 # FPFH + RANSAC (Open3D's global registration tutorial at a 5 cm voxel).
 VOXEL = 0.05
 RANSAC_ITERATIONS, RANSAC_CONFIDENCE = 100_000, 0.999
@@ -34,7 +36,7 @@ def require():
     try:
         import open3d
     except ImportError as e:
-        raise ImportError("the Open3D baselines need open3d: pip install 'bilateral_slice_gave[baselines]' "
+        raise ImportError("the Open3D baselines need open3d: pip install 'bilateral-slice-gave[baselines]' "
                           "(open3d-cpu; on Debian also apt-get install libusb-1.0-0)"
                           + (f" ({e})" if "libusb" in str(e) else "")) from None
     return open3d
@@ -116,7 +118,6 @@ def register(name, rgb0, depth0, rgb1, depth1, K, seed=0):
     """Rt (3, 4) float64 of the baseline `name` (one of NAMES) for one pair."""
     if name not in NAMES:
         raise ValueError(f"unknown Open3D baseline {name!r}; choose from {NAMES}")
-    from .geometry import backproject
 
     def points(depth):
         p = backproject(depth[None].double().cpu(), K[None].double().cpu())[0]
