@@ -34,6 +34,19 @@ def _sizes(text):
     raise argparse.ArgumentTypeError(f"expected HxW[,HxW...], e.g. 480x640, got {text!r}")
 
 
+def _frames(text):
+    """--frames: START:STOP fractions of a sequence, as gave.data reads them."""
+    from gave.data import parse_range
+
+    try:
+        start, stop = parse_range(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    if not 0 <= start < stop <= 1:
+        raise argparse.ArgumentTypeError(f"expected 0 <= START < STOP <= 1, got {text!r}")
+    return text
+
+
 def _grids(text):
     """--grids: n_grid values of the sweep's plan."""
     from .sweep import N_GRIDS
@@ -90,7 +103,7 @@ def _parser():
     ev.add_argument("--checkpoint", default=COMMITTED_GAVE, help="default: the committed 128x128 GAVE")
     ev.add_argument("--root", default=SEVEN_SCENES,
                     help="an RGB-D sequence in the 3DMatch layout (default: the shared 7-Scenes frames)")
-    ev.add_argument("--frames", default="0.7:1", help="the held-out part of the sequence")
+    ev.add_argument("--frames", type=_frames, default="0.7:1", help="the held-out part of the sequence")
     ev.add_argument("--size", type=whole_number(16), default=128)
     ev.add_argument("--limit", type=whole_number(1), default=None, help="the first N pairs only")
     ev.add_argument("--batch-size", type=whole_number(1), default=8)

@@ -114,3 +114,13 @@ def test_evaluate_benchmark_names_a_missing_checkpoint(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "bench", "evaluate", "--checkpoint", str(tmp_path / "none.pt")],
                           capture_output=True, text=True)
     assert proc.returncode != 0 and "--checkpoint: no file" in proc.stderr
+
+
+@pytest.mark.parametrize("flag, value", [("--frames", "0.7"), ("--frames", "0.9:0.2"), ("--limit", "0")])
+def test_evaluate_benchmark_options_are_usage_errors(flag, value):
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "bench", "evaluate", flag, value], capture_output=True, text=True)
+    assert proc.returncode == 2 and f"argument {flag}" in proc.stderr and "Traceback" not in proc.stderr
+
