@@ -183,17 +183,9 @@ def _parser():
 BASELINE_ROWS = {"sift": "SIFT + RANSAC", "identity": "identity", **open3d_baselines.LABELS}
 
 
-def baseline_methods(names):
+def baseline_methods(names, device):
     """{row name: evaluate() method} of the baselines named (keys of BASELINE_ROWS)."""
-    rows = {}
-    for name in names:
-        if name == "sift":
-            rows[BASELINE_ROWS[name]] = evaluate.sift_method(0)
-        elif name == "identity":
-            rows[BASELINE_ROWS[name]] = evaluate.fixed_pose_method("identity")
-        else:
-            rows[BASELINE_ROWS[name]] = evaluate.open3d_method(name, 0)
-    return rows
+    return {BASELINE_ROWS[name]: method for name, method in evaluate.methods_for({}, names, device).items()}
 
 
 def run(argv=None):
@@ -253,7 +245,7 @@ def run(argv=None):
                 with open(os.path.join(args.out, "runs.json"), "w", encoding="utf-8") as f:  # after every run: nothing lost
                     json.dump(records, f, indent=2)
             per_pair[dataset][METHODS[method][0]] = pooled
-        base = evaluate.evaluate(baseline_methods(baselines), test, device, progress=False, per_pair=True)
+        base = evaluate.evaluate(baseline_methods(baselines, device), test, device, progress=False, per_pair=True)
         for name, res in base.items():
             per_pair[dataset][name] = {k: res["per_pair"][k] for k in ("rotation", "translation")}
             records.append({"dataset": dataset, "method": name, "seed": None,
