@@ -35,15 +35,12 @@ def _sizes(text):
 
 
 def _frames(text):
-    """--frames: START:STOP fractions of a sequence, as gave.data reads them."""
-    from gave.data import parse_range
+    """--frames: START:STOP fractions of a sequence (gave.config's check)."""
+    from gave.config import check_frames
 
-    try:
-        start, stop = parse_range(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-    if not 0 <= start < stop <= 1:
-        raise argparse.ArgumentTypeError(f"expected 0 <= START < STOP <= 1, got {text!r}")
+    error = check_frames(text)
+    if error:
+        raise argparse.ArgumentTypeError(error)
     return text
 
 
@@ -125,6 +122,8 @@ def run_evaluate(args):
         sys.exit(f"bench evaluate: --checkpoint: no file {args.checkpoint}")
     if not os.path.isdir(args.root):
         sys.exit(f"bench evaluate: --root: no folder {args.root} (the shared 7-Scenes frames are not beside this clone)")
+    if args.baseline and not os.path.isfile(args.baseline):
+        sys.exit(f"bench evaluate: --baseline: no file {args.baseline}")
     baseline = None
     if args.baseline:
         with open(args.baseline, encoding="utf-8") as f:

@@ -3,7 +3,7 @@ RGB-D pairs (by default the committed 128x128 GAVE on the last 30% of the shared
 frames), run through gave.evaluate.evaluate itself.
 
 Each stage is timed where it enters the code, so the same benchmark times another
-checkout's gave (PYTHONPATH) as long as these entry points keep their names: the data set's
+checkout's gave (run from its folder, bench/README.md) as long as these entry points keep their names: the data set's
 items (loading), gave.pipeline's preprocess_depth (depth preprocessing), the encoder
 module (encoder), gave.pipeline's correspondences (the k-NN and the match weights) and
 randomized_procrustes (alignment), and gave.metrics (metrics). "other" is the rest of the

@@ -18,7 +18,8 @@ def _option(default, help=None, low=None, high=None, choices=None, check=None):
                                             "check": check})
 
 
-def _check_frames(text):
+def check_frames(text):
+    """None when text is a START:STOP fraction range (0 <= START < STOP <= 1), else what is wrong."""
     try:
         start, stop = (float(x) for x in text.split(":"))
     except ValueError:
@@ -57,7 +58,7 @@ class DataConfig:
     dataset: str = _option("synthetic", "synthetic | scannet | 3dmatch | tum", choices=DATASETS)
     root: Optional[str] = _option(None, "the dataset's folder (all but synthetic)")
     split: str = _option("train", "synthetic: train | test; scannet: train | valid | test | all")
-    frames: str = _option("0:1", "fraction range of each sequence's frames, e.g. 0:0.7", check=_check_frames)
+    frames: str = _option("0:1", "fraction range of each sequence's frames, e.g. 0:0.7", check=check_frames)
     spacing: int = _option(20, "frames between the two views of a pair", low=1)
     size: int = _option(128, "square image size, a multiple of 8", low=16, check=lambda v: None if v % 8 == 0
                         else f"must be a multiple of 8, got {v}")
