@@ -4,70 +4,120 @@ L2-normalised features, ratio-test weights, the best matches of each direction."
 import torch
 import torch.nn.functional as F
 
-# The exact search takes a block of query rows at a time, its similarities to every
-# reference (B x rows x M) in one GEMM. On a GPU 4096 rows a block; on a CPU as many rows
-# as keep the block in the caches (CPU_BLOCK_BYTES), where the top-2 pass then reads it.
+# The exact search computes the similarities of a block of queries to every reference in
+# one GEMM, then their top-2 (top2). Two layouts, chosen by _search:
+# - on a GPU, all views at once: blocks of CHUNK query rows (B x CHUNK x M);
+# - on a CPU, one view at a time, over the queries and references with depth only, the
+#   block transposed (references x queries: the GEMM runs about twice as fast in that
+#   shape with C = 32) and as wide as keeps it in the caches (CPU_BLOCK_BYTES).
 CHUNK = 4096
 CPU_BLOCK_BYTES = 8 << 20
-# The top-2 pass: the maximum of each run of TILE columns (one vectorised reduction over
-# the block, the only pass that reads all of it), then a few TILE-wide reads per row.
+# The top-2 pass: the maximum of each run of TILE values (one vectorised reduction over
+# the block, the only pass that reads all of it), then a few TILE-long reads per query.
 TILE = 64
+# Invalid references of the batched search get this bias, below any cosine.
+INVALID_BIAS = -4.0
 
 
-def _chunk_rows(query, M):
-    if query.device.type != "cpu":
-        return CHUNK
-    return max(1, CPU_BLOCK_BYTES // (query.element_size() * query.shape[0] * M))
+def _tile(s, dim, tile):
+    """Positions along dim of the TILE values in tile number `tile`, and those values; the
+    short last tile repeats its last value."""
+    M = s.shape[dim]
+    offsets = torch.arange(TILE, device=s.device).view([TILE if d == dim else 1 for d in range(s.dim())])
+    pos = (tile * TILE + offsets).clamp_max(M - 1)
+    return pos, s.gather(dim, pos)
 
 
-def _tile(s, tile, first=None):
-    """Columns (..., TILE) of the tile numbered `tile` (..., 1) and its values, with the
-    column `first` (..., 1) left out (-inf); the short last tile repeats its last column."""
-    M = s.shape[-1]
-    cols = (tile * TILE + torch.arange(TILE, device=s.device)).clamp_max(M - 1)
-    vals = s.gather(-1, cols)
-    return cols, vals if first is None else vals.masked_fill(cols == first, float("-inf"))
-
-
-def top2(s):
-    """Indices (..., 2) of the largest and the second largest of s (..., M) along its last
-    dimension; of equal values the lower index comes first (as torch.argmax picks).
+def top2(s, dim=-1):
+    """Positions of the largest and the second largest of s along dim, in a new last
+    dimension of 2 (dim itself removed); of equal values the lower position comes first
+    (as torch.argmax picks).
 
     The maxima of the tiles give the tile of the largest value; the runner-up lies in
-    that tile (read again without the largest) or is another tile's maximum."""
-    M = s.shape[-1]
+    that tile (its values without the largest) or is another tile's maximum."""
+    dim = dim % s.dim()
+    M = s.shape[dim]
     if M < 2:
-        raise ValueError(f"top2: needs at least 2 values along the last dimension, got {M}")
+        raise ValueError(f"top2: needs at least 2 values along dimension {dim}, got {M}")
     n = M // TILE
-    tile_max = s[..., :n * TILE].unflatten(-1, (n, TILE)).amax(-1)
+    tile_max = s.narrow(dim, 0, n * TILE).unflatten(dim, (n, TILE)).amax(dim + 1)
     if n * TILE < M:  # the last, shorter tile
-        tile_max = torch.cat([tile_max, s[..., n * TILE:].amax(-1, keepdim=True)], -1)
-    win = tile_max.argmax(-1, keepdim=True)  # the first tile holding the largest value
-    cols, vals = _tile(s, win)
-    first = cols.gather(-1, vals.argmax(-1, keepdim=True))
-    _, rest = _tile(s, win, first)
-    runner_up = tile_max.scatter(-1, win, rest.amax(-1, keepdim=True)).argmax(-1, keepdim=True)
-    cols, vals = _tile(s, runner_up, first)
-    return torch.cat([first, cols.gather(-1, vals.argmax(-1, keepdim=True))], -1)
+        tile_max = torch.cat([tile_max, s.narrow(dim, n * TILE, M - n * TILE).amax(dim, keepdim=True)], dim)
+    win = tile_max.argmax(dim, keepdim=True)  # the first tile holding the largest value
+    pos, vals = _tile(s, dim, win)
+    first = pos.gather(dim, vals.argmax(dim, keepdim=True))
+    rest = vals.masked_fill(pos == first, float("-inf"))
+    runner_up = tile_max.scatter(dim, win, rest.amax(dim, keepdim=True)).argmax(dim, keepdim=True)
+    pos, vals = _tile(s, dim, runner_up)
+    second = pos.gather(dim, vals.masked_fill(pos == first, float("-inf")).argmax(dim, keepdim=True))
+    return torch.cat([first, second], dim).movedim(dim, -1)
 
 
-def knn2(query, ref, valid_ref=None, chunk=None):
+def search_batched(query, ref, valid_ref=None, chunk=CHUNK):
+    """Indices (B, N, 2) of knn2's matches for every query, all views at once, `chunk`
+    query rows a GEMM; invalid references rank below every valid one."""
+    bias = None if valid_ref is None else (~valid_ref[:, None, :]).to(query.dtype) * INVALID_BIAS
+    ref_t = ref.transpose(1, 2)
+    idxs = []
+    for start in range(0, query.shape[1], chunk):
+        s = torch.bmm(query[:, start:start + chunk], ref_t)  # (B, n, M)
+        idxs.append(top2(s if bias is None else s.add_(bias)))
+    return torch.cat(idxs, 1)
+
+
+def _columns(query, refs):
+    """Queries a block of search_per_view: CPU_BLOCK_BYTES of similarities, in whole
+    multiples of 32 (MKL's GEMM ran widths such as 155 up to a third slower than 128)."""
+    return max(32, CPU_BLOCK_BYTES // (query.element_size() * refs) // 32 * 32)
+
+
+def search_per_view(query, ref, valid_query=None, valid_ref=None, chunk=None):
+    """Indices (B, N, 2) of knn2's matches on a CPU, one view at a time, the queries and
+    references outside valid_query / valid_ref left out of the GEMMs (a view with fewer
+    than two valid references takes search_batched's ranking); `chunk` queries a GEMM
+    (default: as many as CPU_BLOCK_BYTES holds). Unsearched queries get (0, 0)."""
+    B, N = query.shape[:2]
+    idx = torch.zeros(B, N, 2, dtype=torch.long, device=query.device)
+    for b in range(B):
+        queries = torch.arange(N) if valid_query is None else valid_query[b].nonzero().squeeze(1)
+        refs = torch.arange(ref.shape[1]) if valid_ref is None else valid_ref[b].nonzero().squeeze(1)
+        if len(refs) < 2:
+            view_valid = None if valid_ref is None else valid_ref[b:b + 1]
+            idx[b, queries] = search_batched(query[b:b + 1, queries], ref[b:b + 1], view_valid)[0]
+            continue
+        r = ref[b, refs]
+        q_t = query[b, queries].t().contiguous()  # (C, n): a block is a slice of its columns
+        width = chunk or _columns(query, len(refs))
+        block = torch.empty(len(refs) * min(width, len(queries)), dtype=query.dtype)
+        for start in range(0, len(queries), width):
+            cols = q_t[:, start:start + width]
+            s = torch.mm(r, cols, out=block[:len(refs) * cols.shape[1]].view(len(refs), -1))  # (refs, n)
+            idx[b, queries[start:start + width]] = refs[top2(s, dim=0)]
+    return idx
+
+
+def _search(query):
+    """The layout of the search on query's device (see CHUNK)."""
+    return search_per_view if query.device.type == "cpu" else search_batched
+
+
+def knn2(query, ref, valid_ref=None, valid_query=None, chunk=None):
     """For each query feature (B, N, C) its two most similar reference features (B, M, C)
     by cosine similarity (inputs L2-normalised). Exact (of equal similarities the lower
     reference index first), in blocks of `chunk` queries (default: see CHUNK) so that
     128x128 views fit in memory; differentiable through the returned similarities.
-    Returns (sim (B, N, 2), idx (B, N, 2)), best first. Invalid references never win."""
+    Returns (sim (B, N, 2), idx (B, N, 2)), best first. Invalid references never win
+    (while two valid ones exist); queries outside valid_query are not searched: their
+    matches are (0, 0)."""
     B, M = ref.shape[:2]
-    chunk = chunk or _chunk_rows(query, M)
-    idxs = []
     with torch.no_grad():
-        # Invalid references get -4, below any cosine.
-        bias = None if valid_ref is None else (~valid_ref[:, None, :]).to(query.dtype) * -4.0
-        ref_t = ref.detach().transpose(1, 2)
-        for start in range(0, query.shape[1], chunk):
-            s = torch.bmm(query[:, start:start + chunk].detach(), ref_t)  # (B, n, M)
-            idxs.append(top2(s if bias is None else s.add_(bias)))
-    idx = torch.cat(idxs, 1)
+        q, r = query.detach(), ref.detach()
+        if _search(query) is search_per_view:
+            idx = search_per_view(q, r, valid_query, valid_ref, chunk)
+        else:
+            idx = search_batched(q, r, valid_ref, chunk or CHUNK)
+            if valid_query is not None:
+                idx = idx.masked_fill(~valid_query[..., None], 0)
     # The two similarities again, differentiably, from the chosen rows only.
     picked = ref.gather(1, idx.reshape(B, -1, 1).expand(-1, -1, ref.shape[2])).reshape(*idx.shape, -1)
     return (query[:, :, None, :] * picked).sum(-1), idx
@@ -82,14 +132,15 @@ def correspondences(feat0, feat1, valid0, valid1, top=200):
     """Matches between two views: features (B, C, H, W), valid (B, H, W) (has depth).
 
     Returns idx0 (B, 2*top), idx1 (B, 2*top) pixel indices into the flattened views and
-    weights (B, 2*top): the `top` best of view 0 -> 1 then of view 1 -> 0."""
+    weights (B, 2*top): the `top` best of view 0 -> 1 then of view 1 -> 0. Pixels without
+    depth have weight 0 (and are not searched)."""
     B, C = feat0.shape[:2]
     f0 = F.normalize(feat0.reshape(B, C, -1).transpose(1, 2), dim=-1)
     f1 = F.normalize(feat1.reshape(B, C, -1).transpose(1, 2), dim=-1)
     v0, v1 = valid0.reshape(B, -1), valid1.reshape(B, -1)
     out = []
     for fa, fb, va, vb in ((f0, f1, v0, v1), (f1, f0, v1, v0)):
-        sim, idx = knn2(fa, fb, vb)
+        sim, idx = knn2(fa, fb, vb, va)
         w = ratio_weight(sim) * va * vb.gather(1, idx[..., 0])
         w_top, q = w.topk(top, dim=1)
         out.append((q, idx[..., 0].gather(1, q), w_top))

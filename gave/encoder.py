@@ -36,13 +36,34 @@ class ConvBN(nn.Module):
         return F.relu(x) if self.relu else x
 
 
+class MaxPool3x3(nn.Module):
+    """nn.MaxPool2d(3, stride=1, padding=1). Without autograd on a CPU, the same values from
+    two separable passes of elementwise maxima, about 5x faster than max_pool2d's NCHW CPU
+    kernel (30% of the encoder's time in evaluation). With autograd, max_pool2d itself,
+    whose gradient goes to the first maximum of each window."""
+
+    def forward(self, x):
+        if x.device.type != "cpu" or (torch.is_grad_enabled() and x.requires_grad):
+            return F.max_pool2d(x, 3, stride=1, padding=1)
+        return _max_of_three(_max_of_three(x, -1), -2)
+
+
+def _max_of_three(x, dim):
+    """Each value's maximum with its neighbours along dim (the edges with one neighbour)."""
+    n = x.shape[dim]
+    out = x.clone()
+    out.narrow(dim, 1, n - 1).copy_(torch.maximum(out.narrow(dim, 1, n - 1), x.narrow(dim, 0, n - 1)))
+    out.narrow(dim, 0, n - 1).copy_(torch.maximum(out.narrow(dim, 0, n - 1), x.narrow(dim, 1, n - 1)))
+    return out
+
+
 def visual_block(ch, dilation):
     return nn.Sequential(
         nn.Conv2d(ch, ch, 3, padding=dilation, dilation=dilation),
         nn.BatchNorm2d(ch, affine=False),
         nn.ReLU(),
         nn.Conv2d(ch, ch, 3, padding=dilation, dilation=dilation),
-        nn.MaxPool2d(3, stride=1, padding=1),
+        MaxPool3x3(),
     )
 
 

@@ -7,6 +7,7 @@ recall, correspondence accuracy) layouts as Markdown and writes them as JSON and
 
 import argparse
 import csv
+import hashlib
 import json
 import os
 import sys
@@ -33,21 +34,56 @@ def _pixel_centres(idx, W):
     return torch.stack([(idx % W).float() + 0.5, torch.div(idx, W, rounding_mode="floor").float() + 0.5], -1)
 
 
+class ViewFeatures:
+    """model.features of a batch's two views, each distinct view through the encoder once:
+    a sequence's pairs share frames (frame j is view 1 of the pair from j - spacing and
+    view 0 of the pair to j + spacing), so they need about half the encodings. It keeps
+    the views of the batch before (pairs come in sequence order), known by a hash of their
+    rgb and depth (BLAKE2b). The model must not change while it is used."""
+
+    def __init__(self, model):
+        self.model, self.known = model, {}  # {hash of a view: its features}
+
+    @staticmethod
+    def _key(rgb, depth):
+        h = hashlib.blake2b(rgb.cpu().numpy().tobytes(), digest_size=16)
+        h.update(depth.cpu().numpy().tobytes())
+        return h.digest()
+
+    def __call__(self, b):
+        B = b["rgb0"].shape[0]
+        views = [(b[f"rgb{v}"][k], b[f"depth{v}"][k]) for v in (0, 1) for k in range(B)]
+        keys = [self._key(*view) for view in views]
+        new = {}  # hash: the first of the views not seen before
+        for key, view in zip(keys, views):
+            if key not in self.known:
+                new.setdefault(key, view)
+        known = dict(self.known)
+        if new:
+            rgb, depth = (torch.stack([view[j] for view in new.values()]) for j in (0, 1))
+            known.update(zip(new, self.model.features(rgb, depth)))
+        feats = torch.stack([known[key] for key in keys])
+        self.known = {key: known[key] for key in keys}
+        return feats[:B], feats[B:]
+
+
 class ModelMethod:
     """A Registration model as an evaluate() method; alignment names the randomized
     Procrustes' subsets (gave.pipeline.ALIGNMENTS: "boost", the paper's evaluation, or
-    "train", those of training)."""
+    "train", those of training). Each distinct frame goes through the encoder once
+    (ViewFeatures)."""
 
     def __init__(self, model, alignment="boost", seed=0):
         if alignment not in ALIGNMENTS:
             raise ValueError(f"alignment must be one of {sorted(ALIGNMENTS)}, got {alignment!r}")
         self.model, self.alignment, self.seed = model.eval(), alignment, seed
+        self.view_features = ViewFeatures(self.model)
 
     @torch.no_grad()
     def __call__(self, b, batch_index):
         g = torch.Generator().manual_seed(self.seed + batch_index)
         out = self.model(b["rgb0"], b["depth0"], b["rgb1"], b["depth1"], b["K"], alignment=self.alignment,
-                         generator=g)
+                         generator=g, features=self.view_features(b))
         H, W = b["depth0"].shape[2:]
         p0, p1 = backproject(b["depth0"], b["K"]), backproject(b["depth1"], b["K"])
         take = lambda p, i: p.gather(1, i[..., None].expand(*i.shape, 3))  # noqa: E731

@@ -27,10 +27,10 @@ def translation_error(t_est, t_gt):
 def _nn_sq(a, b):
     """Squared distance from each point of a (B, N, 3) to its nearest neighbour in b
     (B, M, 3): exact, by a k-d tree (clouds of 30k points would need a 30k x 30k
-    distance matrix otherwise)."""
+    distance matrix otherwise), its queries on every core."""
     from scipy.spatial import cKDTree
 
-    out = [cKDTree(y.detach().cpu().double().numpy()).query(x.detach().cpu().double().numpy())[0]
+    out = [cKDTree(y.detach().cpu().double().numpy()).query(x.detach().cpu().double().numpy(), workers=-1)[0]
            for x, y in zip(a, b)]
     return torch.tensor(np.stack(out), device=a.device).square().to(a.dtype)
 

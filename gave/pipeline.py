@@ -26,7 +26,9 @@ class Registration(nn.Module):
     view-0 points into view 1, the matches and, when training, the losses.
 
     rgb in [-1, 1] (B, 3, H, W), depth in metres (B, 1, H, W) with 0 for holes, K (B, 3, 3).
-    The encoder takes (rgb, preprocessed depth) and returns (B, C, H, W) features."""
+    The encoder takes (rgb, preprocessed depth) and returns (B, C, H, W) features;
+    features=(f0, f1), from self.features, gives them computed beforehand (evaluation
+    encodes each frame once, gave.evaluate.ViewFeatures)."""
 
     def __init__(self, encoder, top=200):
         super().__init__()
@@ -40,8 +42,8 @@ class Registration(nn.Module):
         return f.float()
 
     def forward(self, rgb0, depth0, rgb1, depth1, K, Rt_gt=None, supervised=False, alignment="train",
-                generator=None):
-        f0, f1 = self.features(rgb0, depth0), self.features(rgb1, depth1)
+                generator=None, features=None):
+        f0, f1 = features if features is not None else (self.features(rgb0, depth0), self.features(rgb1, depth1))
         p0, p1 = backproject(depth0, K), backproject(depth1, K)
         i0, i1, w = correspondences(f0, f1, depth0[:, 0] > 0, depth1[:, 0] > 0, self.top)
         P, Q = _gather(p0, i0), _gather(p1, i1)

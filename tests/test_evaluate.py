@@ -194,3 +194,29 @@ def test_numeric_options_are_usage_errors(capsys, flag, value):
     with pytest.raises(SystemExit) as e:
         evaluate.run(["--baselines", "identity", flag, value])
     assert e.value.code == 2 and flag in capsys.readouterr().err
+
+
+def test_each_frame_of_a_sequence_goes_through_the_encoder_once():
+    """Pairs (F0, F1), (F1, F2) then (F2, F3), (F3, F4): the first batch encodes F0-F2, the
+    second F3 and F4 (F2 is the batch before's); every pair gets each view's features."""
+    from gave.encoder import GAVEEncoder
+    from gave.pipeline import Registration
+
+    g = torch.Generator().manual_seed(0)
+    model = Registration(GAVEEncoder()).eval()
+    frames = [(torch.rand(3, 32, 32, generator=g) * 2 - 1, torch.rand(1, 32, 32, generator=g) + 0.5) for _ in range(5)]
+    encoded = []
+    model.encoder.register_forward_pre_hook(lambda module, args: encoded.append(args[0].shape[0]))
+    views = evaluate.ViewFeatures(model)
+    with torch.no_grad():
+        expected = model.features(torch.stack([f[0] for f in frames]), torch.stack([f[1] for f in frames]))
+        encoded.clear()
+        for first in (0, 2):
+            pairs = [(first, first + 1), (first + 1, first + 2)]
+            batch = {f"{key}{v}": torch.stack([frames[p[v]][j] for p in pairs])
+                     for v in (0, 1) for j, key in enumerate(("rgb", "depth"))}
+            f0, f1 = views(batch)
+            for k, (i, j) in enumerate(pairs):
+                torch.testing.assert_close(f0[k], expected[i])
+                torch.testing.assert_close(f1[k], expected[j])
+    assert encoded == [3, 2]

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from gave import FUSIONS, GAVEEncoder, load_released_encoder, preprocess_depth
 from gave.checkpoint import read_released
 from gave.depth import CHECK_EVERY, SIGMA_GREY, WINDOW, _neighbours, _spatial_weights
+from gave.encoder import MaxPool3x3
 
 
 def _inputs(B=2, H=24, W=32, seed=0):
@@ -256,3 +257,24 @@ def test_hole_filling_gives_the_bits_of_whole_image_rounds(holes, dtype, max_ite
     rgb = torch.rand(B, 3, H, W, generator=g, dtype=dtype) * 2 - 1
     out = preprocess_depth(depth, rgb, max_iters)
     assert torch.equal(out, whole_image_preprocess_depth(depth, rgb, max_iters))
+
+
+@pytest.mark.parametrize("shape", [(8, 64, 32, 32), (1, 1, 1, 1), (2, 3, 1, 7), (1, 2, 5, 1), (1, 4, 9, 6)])
+def test_max_pool_3x3_gives_max_pool2d_s_values_and_gradient(shape):
+    """The separable maxima of inference are max_pool2d's values bit for bit (ties, -inf
+    and NaN included); with autograd the layer is max_pool2d, its gradient too."""
+    g = torch.Generator().manual_seed(sum(shape))
+    x = torch.randint(-3, 4, shape, generator=g).float()  # many equal neighbours
+    x.view(-1)[::7] = float("-inf")
+    x.view(-1)[::11] = float("nan")
+    pool = MaxPool3x3()
+    with torch.no_grad():
+        expected = F.max_pool2d(x, 3, stride=1, padding=1)
+        assert torch.equal(pool(x).isnan(), expected.isnan())
+        assert torch.equal(pool(x).nan_to_num(), expected.nan_to_num())
+    x = torch.randint(-3, 4, shape, generator=g).double().requires_grad_()  # ties: gradients differ by rule
+    out = pool(x)
+    torch.testing.assert_close(out, F.max_pool2d(x, 3, stride=1, padding=1), rtol=0, atol=0)
+    torch.testing.assert_close(torch.autograd.grad(out.sum(), x)[0],
+                               torch.autograd.grad(F.max_pool2d(x, 3, stride=1, padding=1).sum(), x)[0],
+                               rtol=0, atol=0)

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from gave.alignment import correspondence_loss, randomized_procrustes, weighted_procrustes
 from gave.checkpoint import load_model
 from gave.config import DataConfig
-from gave.correspondence import correspondences, knn2, ratio_weight, top2
+from gave.correspondence import CHUNK, correspondences, knn2, ratio_weight, search_batched, search_per_view, top2
 from gave.data import build_dataset
 from gave.geometry import backproject, compose, invert, project, transform
 from gave.metrics import (chamfer, correspondence_accuracy, feature_match_recall, rotation_error,
@@ -41,25 +41,56 @@ def brute_force_knn2(q, r, valid=None):
     return full.sort(dim=-1, descending=True, stable=True).indices[..., :2], full
 
 
+# knn2's two layouts (gave.correspondence._search picks by device), both run here on the CPU.
+SEARCHES = {"per view": lambda q, r, valid, chunk: search_per_view(q, r, None, valid, chunk),
+            "batched": lambda q, r, valid, chunk: search_batched(q, r, valid, chunk or CHUNK)}
+
+
+@pytest.mark.parametrize("search", SEARCHES)
 @pytest.mark.parametrize("M", [2, 3, 63, 64, 65, 200, 1000])
 @pytest.mark.parametrize("chunk", [None, 1, 64])
-def test_knn2_matches_brute_force_and_respects_validity(M, chunk):
+def test_searches_match_brute_force_and_respect_validity(search, M, chunk):
     g = torch.Generator().manual_seed(M)
     q = F.normalize(torch.randn(2, 300, 8, generator=g), dim=-1)
     r = F.normalize(torch.randn(2, M, 8, generator=g), dim=-1)
     valid = torch.rand(2, M, generator=g) > 0.3
     valid[:, :2] = True
-    sim, idx = knn2(q, r, valid, chunk=chunk)
+    idx = SEARCHES[search](q, r, valid, chunk)
     expected, full = brute_force_knn2(q, r, valid)
     assert torch.equal(idx, expected)
     # Without ties, the same indices as a top-k over every similarity (what knn2 used to take).
     assert torch.equal(idx, full.topk(2, dim=-1).indices)
-    torch.testing.assert_close(sim, full.gather(-1, idx), rtol=0, atol=1e-6)
     assert valid.gather(1, idx[..., 0]).all()
 
 
+def test_knn2_returns_the_chosen_similarities_and_leaves_invalid_queries_unsearched():
+    g = torch.Generator().manual_seed(3)
+    q = F.normalize(torch.randn(2, 300, 8, generator=g), dim=-1)
+    r = F.normalize(torch.randn(2, 200, 8, generator=g), dim=-1)
+    valid_q, valid_r = torch.rand(2, 300, generator=g) > 0.2, torch.rand(2, 200, generator=g) > 0.3
+    sim, idx = knn2(q, r, valid_r, valid_q)
+    expected, full = brute_force_knn2(q, r, valid_r)
+    assert torch.equal(idx[valid_q], expected[valid_q])
+    assert (idx[~valid_q] == 0).all()
+    torch.testing.assert_close(sim[valid_q], full.gather(-1, idx)[valid_q], rtol=0, atol=1e-6)
+
+
+def test_a_view_with_fewer_than_two_valid_references_ranks_the_invalid_ones_below():
+    g = torch.Generator().manual_seed(4)
+    q = F.normalize(torch.randn(2, 50, 8, generator=g), dim=-1)
+    r = F.normalize(torch.randn(2, 70, 8, generator=g), dim=-1)
+    valid = torch.zeros(2, 70, dtype=torch.bool)
+    valid[0, 17] = True  # view 0: one valid reference; view 1: none
+    expected, _ = brute_force_knn2(q, r, valid)
+    for search in SEARCHES.values():
+        idx = search(q, r, valid, None)
+        assert torch.equal(idx, expected)
+        assert (idx[0, :, 0] == 17).all()
+
+
+@pytest.mark.parametrize("search", SEARCHES)
 @pytest.mark.parametrize("M", [2, 64, 130, 1000])
-def test_knn2_breaks_ties_by_the_lower_reference_index(M):
+def test_searches_break_ties_by_the_lower_reference_index(search, M):
     """Equal similarities from repeated reference features, within one tile of the search
     and across tiles: the lower index is the best, the next equal one the runner-up."""
     g = torch.Generator().manual_seed(M)
@@ -67,11 +98,22 @@ def test_knn2_breaks_ties_by_the_lower_reference_index(M):
     copies = torch.randint(M, (M // 2 + 1,), generator=g)
     r[0, torch.randperm(M, generator=g)[:len(copies)]] = r[0, copies]
     q = r[:, torch.randint(M, (200,), generator=g)]  # every query has an exact match, often two
-    sim, idx = knn2(q, r)
-    expected, _ = brute_force_knn2(q, r)
+    idx = SEARCHES[search](q, r, None, None)
+    expected, full = brute_force_knn2(q, r)
     assert torch.equal(idx, expected)
-    assert (idx[..., 0] < idx[..., 1])[sim[..., 0] == sim[..., 1]].all()
-    torch.testing.assert_close(sim[..., 0], torch.ones(1, 200), rtol=0, atol=1e-6)
+    best = full.gather(-1, idx)
+    assert (idx[..., 0] < idx[..., 1])[best[..., 0] == best[..., 1]].all()
+
+
+@pytest.mark.parametrize("shape", [(5, 300), (300, 5), (2, 129, 3), (2, 1000)])
+def test_top2_along_any_dimension_matches_a_stable_sort(shape):
+    g = torch.Generator().manual_seed(len(shape))
+    s = torch.randint(0, 40, shape, generator=g).float()  # many ties
+    for dim in range(len(shape)):
+        if shape[dim] < 2:
+            continue
+        expected = s.sort(dim=dim, descending=True, stable=True).indices.narrow(dim, 0, 2).movedim(dim, -1)
+        assert torch.equal(top2(s, dim), expected)
 
 
 def test_top2_needs_two_values():
