@@ -12,6 +12,9 @@ CPU_SOURCES = [
     os.path.join(CSRC, "ops.cpp"),
     os.path.join(CSRC, "autograd.cpp"),
     os.path.join(CSRC, "cpu", "bilateral_slice_cpu.cpp"),
+    os.path.join(CSRC, "cpu", "kernels_avx512.cpp"),
+    os.path.join(CSRC, "cpu", "kernels_avx2.cpp"),
+    os.path.join(CSRC, "cpu", "kernels_baseline.cpp"),
 ]
 # The torch-facing launcher (needs torch's CUDA headers) and the torch-free kernels.
 CUDA_SOURCES = [
@@ -22,8 +25,8 @@ CUDA_SOURCES = [
 CUDA_KERNEL_SOURCES = [os.path.join(CSRC, "cuda", "bilateral_slice_kernels.cu")]
 
 # CPU: portable by default. The kernels are compiled for AVX-512, AVX2+FMA and baseline
-# x86-64 inside cpu/bilateral_slice_cpu.cpp (#pragma GCC target regions) and chosen at run
-# time, so these flags name no CPU. -ffp-contract=off: no fused multiply-adds where the
+# x86-64, one file each (cpu/kernels_<isa>.cpp, a #pragma GCC target region), and chosen at
+# run time by cpu/bilateral_slice_cpu.cpp, so these flags name no CPU. -ffp-contract=off: no fused multiply-adds where the
 # source has none, so that every instruction-set path rounds alike (the same bits).
 CXX_FLAGS = ["-O3", "-std=c++17", "-fopenmp", "-ffp-contract=off"]
 # BILATERAL_SLICE_NATIVE_ARCH=1 (local builds only): also -march=native, for the machine that

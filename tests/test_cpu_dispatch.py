@@ -1,5 +1,5 @@
-"""The CPU kernels' instruction-set paths (cpu/bilateral_slice_cpu.cpp: AVX-512, AVX2+FMA,
-baseline, chosen at run time): every path this machine runs gives the same bits as every
+"""The CPU kernels' instruction-set paths (cpu/kernels_<isa>.cpp: AVX-512, AVX2+FMA,
+baseline, chosen at run time by cpu/bilateral_slice_cpu.cpp): every path this machine runs gives the same bits as every
 other, forward and backward, through the private ops that name a path; the production op
 takes the best one; and the build carries no CPU-specific flag."""
 

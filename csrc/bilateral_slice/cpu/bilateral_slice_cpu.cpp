@@ -1,84 +1,37 @@
 // The CPU implementation of bilateral_slice's operators: the kernels of kernels.h, compiled
-// for several x86-64 instruction sets in this one file and chosen at run time for the CPU
-// that loads the library, so that one build (a wheel) runs everywhere and fast where it can:
+// for several x86-64 instruction sets, one translation unit each (kernels_<isa>.cpp: in
+// one file GCC inlined less in each copy; docs/design.md), and chosen at run time for the
+// CPU that loads the library, so that one build (a wheel) runs everywhere and fast where
+// it can:
 //   avx512    AVX-512 F/BW/DQ/VL/CD with AVX2 and FMA (Skylake-SP and later; 256-bit vectors
 //             preferred, as GCC tunes for those CPUs, with the 512-bit block transposes);
-//   avx2      AVX2 and FMA (Haswell and later);
+//   avx2      AVX2 and FMA (Haswell and later), with 8x8 block transposes;
 //   baseline  x86-64 (SSE2), or an aarch64 build's baseline.
 // Every path rounds alike: the kernels' multiply-adds are explicit fused ones (std::fma: an
 // instruction with FMA, the C library's exact one on the baseline path) and the build sets
 // -ffp-contract=off (the compiler fuses nothing else), so all give the same bits
 // (tests/test_cpu_dispatch.py checks it through the private ops _forward_cpu_isa /
 // _backward_cpu_isa).
-#include <ATen/Parallel.h>
 #include <torch/library.h>
 
 #include <algorithm>
-#include <cmath>
 #include <string>
 #include <vector>
-#if defined(__GNUC__) && defined(__x86_64__)
-#include <immintrin.h>
-#define BS_CPU_X86_CLONES 1
-#else
-#define BS_CPU_X86_CLONES 0
-#endif
 
 #include "../bilateral_slice.h"
-
-#if BS_CPU_X86_CLONES
-#pragma GCC push_options
-// (GCC 12's AVX-512 intrinsics warn of their own placeholder operands.)
-#pragma GCC diagnostic push
-#pragma GCC diagnostic ignored "-Wuninitialized"
-#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
-#pragma GCC target("avx512f,avx512bw,avx512dq,avx512vl,avx512cd,avx2,fma,bmi,bmi2,lzcnt,popcnt,prefer-vector-width=256")
-#define BS_CPU_ISA avx512
-#define BS_CPU_AVX512 1
-#include "kernels.h"
-#undef BS_CPU_AVX512
-#undef BS_CPU_ISA
-#pragma GCC diagnostic pop
-#pragma GCC pop_options
-
-#pragma GCC push_options
-#pragma GCC target("avx2,fma,bmi,bmi2,lzcnt,popcnt")
-#define BS_CPU_ISA avx2
-#define BS_CPU_AVX512 0
-#include "kernels.h"
-#undef BS_CPU_AVX512
-#undef BS_CPU_ISA
-#pragma GCC pop_options
-#endif
-
-#define BS_CPU_ISA baseline
-#define BS_CPU_AVX512 0
-#include "kernels.h"
-#undef BS_CPU_AVX512
-#undef BS_CPU_ISA
+#include "kernel_table.h"
 
 namespace bilateral_slice {
 namespace {
 
-// One instruction set's kernels for element type T.
 template <typename T>
-struct CpuKernels {
-  void (*forward)(const SliceShape&, const T*, const T*, const T*, T*);
-  void (*backward_pixels)(const SliceShape&, const T*, const T*, const T*, const T*, T*, T*);
-  void (*backward_grid)(const SliceShape&, const T*, const T*, const T*, T*);
-};
-
-#define BS_CPU_KERNELS(ISA) \
-  CpuKernels<T> { cpu::ISA::forward_kernel<T>, cpu::ISA::backward_pixels_kernel<T>, cpu::ISA::backward_grid_kernel<T> }
-
-template <typename T>
-CpuKernels<T> kernels_for(const std::string& isa) {
+cpu::Kernels<T> kernels_for(const std::string& isa) {
 #if BS_CPU_X86_CLONES
-  if (isa == "avx512") return BS_CPU_KERNELS(avx512);
-  if (isa == "avx2") return BS_CPU_KERNELS(avx2);
+  if (isa == "avx512") return cpu::avx512::kernels<T>();
+  if (isa == "avx2") return cpu::avx2::kernels<T>();
 #endif
   TORCH_CHECK_VALUE(isa == "baseline", "bilateral_slice: no CPU kernels for instruction set '", isa, "'");
-  return BS_CPU_KERNELS(baseline);
+  return cpu::baseline::kernels<T>();
 }
 
 // The instruction sets compiled in that this CPU runs, best first.
@@ -143,7 +96,7 @@ Grads backward_with(const at::Tensor& grad_output, const at::Tensor& grid, const
   const auto guide_c = guide.contiguous(), input_c = input.contiguous();
   const auto gout_c = grad_output.to(input.scalar_type()).contiguous();
   AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "bilateral_slice_backward_cpu", [&] {
-    const CpuKernels<scalar_t> k = kernels_for<scalar_t>(isa);
+    const cpu::Kernels<scalar_t> k = kernels_for<scalar_t>(isa);
     if (output_mask[1] || output_mask[2]) {
       const auto grid_cl = channel_last_grid(grid);
       k.backward_pixels(s, grid_cl.data_ptr<scalar_t>(), guide_c.data_ptr<scalar_t>(), input_c.data_ptr<scalar_t>(),

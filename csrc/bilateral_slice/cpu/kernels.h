@@ -1,9 +1,9 @@
 // The CPU kernels of bilateral_slice (forward, backward_pixels, backward_grid), included
-// once per instruction set by bilateral_slice_cpu.cpp: each inclusion compiles them for
-// one ISA (its #pragma GCC target region) into namespace BS_CPU_ISA, and the dispatcher
-// there picks one at run time. No include guard, on purpose; everything this file uses
-// from the standard library and ATen is included before the first region, so that none
-// of their inline code is compiled for an instruction set the CPU may lack.
+// by one translation unit per instruction set (kernels_<isa>.cpp): each compiles them for
+// its ISA (its #pragma GCC target region) into namespace BS_CPU_ISA, with the table
+// kernels<T>() at the end, and bilateral_slice_cpu.cpp picks one at run time; the unit's
+// BS_CPU_AVX512 or BS_CPU_AVX2 adds its register transposes. Everything this file uses
+// from the standard library and ATen comes from kernel_table.h, included before the region.
 //
 // Slicing a segment: the grid is read in a channel-last copy (B, GD, GH, GW, Cg); the
 // segment's row first interpolates the few grid columns it touches along y (R below),
@@ -165,6 +165,48 @@ void pixels_from_rows<float>(const float* rows, int64_t C, float* pix) {
 }
 #endif
 
+#if BS_CPU_AVX2
+// dst[i*ds + k] = src[k*ss + i] for an 8x8 float block, through registers (the scalar
+// loops above were 40% of the grid gradient on an AVX2 CPU).
+[[gnu::always_inline]] inline void transpose8(const float* src, int64_t ss, float* dst, int64_t ds) {
+  __m256 r[8], t[8];
+  for (int i = 0; i < 8; ++i) r[i] = _mm256_loadu_ps(src + i * ss);
+  for (int i = 0; i < 8; i += 2) {
+    t[i] = _mm256_unpacklo_ps(r[i], r[i + 1]);
+    t[i + 1] = _mm256_unpackhi_ps(r[i], r[i + 1]);
+  }
+  for (int i = 0; i < 8; i += 4) {
+    r[i] = _mm256_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(1, 0, 1, 0));
+    r[i + 1] = _mm256_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(3, 2, 3, 2));
+    r[i + 2] = _mm256_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(1, 0, 1, 0));
+    r[i + 3] = _mm256_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(3, 2, 3, 2));
+  }
+  for (int i = 0; i < 4; ++i) {
+    t[i] = _mm256_permute2f128_ps(r[i], r[i + 4], 0x20);
+    t[i + 4] = _mm256_permute2f128_ps(r[i], r[i + 4], 0x31);
+  }
+  for (int i = 0; i < 8; ++i) _mm256_storeu_ps(dst + i * ds, t[i]);
+}
+
+template <>
+void rows_from_pixels<float>(const float* pix, int64_t C, float* rows) {
+  static_assert(kTile == 16, "two 8x8 blocks per channel octet");
+  int64_t c = 0;
+  for (; c + 8 <= C; c += 8)
+    for (int64_t j = 0; j < kTile; j += 8) transpose8(pix + j * C + c, C, rows + c * kTile + j, kTile);
+  for (; c < C; ++c)
+    for (int64_t j = 0; j < kTile; ++j) rows[c * kTile + j] = pix[j * C + c];
+}
+template <>
+void pixels_from_rows<float>(const float* rows, int64_t C, float* pix) {
+  int64_t c = 0;
+  for (; c + 8 <= C; c += 8)
+    for (int64_t j = 0; j < kTile; j += 8) transpose8(rows + c * kTile + j, kTile, pix + j * C + c, C);
+  for (; c < C; ++c)
+    for (int64_t j = 0; j < kTile; ++j) pix[j * C + c] = rows[c * kTile + j];
+}
+#endif
+
 // Calls fn(b, y, x0, n) for every row segment, in parallel over segments.
 template <typename Fn>
 void for_each_segment(const SliceShape& s, Fn fn) {
@@ -260,12 +302,13 @@ void backward_pixels_kernel(const SliceShape& s, const T* grid_cl, const T* guid
   const int64_t HW = s.H * s.W, grid_b = s.GD * s.GH * s.GW * s.Cg;
   for_each_segment(s, [&](int64_t b, int64_t y, int64_t x0, int64_t n) {
     thread_local std::vector<T> buf;
-    T* coef = scratch(buf, kTile * (2 * s.Cg + 2 * s.Cin + s.Cout + 1));
+    T* coef = scratch(buf, kTile * (2 * s.Cg + 2 * s.Cin + s.Cout + 2));
     T* dcoef = coef + kTile * s.Cg;
     T* in = dcoef + kTile * s.Cg;
     T* gout = in + kTile * s.Cin;
     T* gin = gout + kTile * s.Cout;
     T* gguide = gin + kTile * s.Cin;
+    T* d = gguide + kTile;  // one output channel's guide derivative (a local array was scalarised)
     const int64_t p0 = y * s.W + x0;
     load_rows(input + b * s.Cin * HW, s.Cin, HW, p0, n, in);
     load_rows(grad_out + b * s.Cout * HW, s.Cout, HW, p0, n, gout);
@@ -289,7 +332,6 @@ void backward_pixels_kernel(const SliceShape& s, const T* grid_cl, const T* guid
       for (int64_t g = 0; g < s.groups; ++g) {
         const T* v = in + g * s.kin * kTile;
         for (int64_t k = 0; k < s.kout; ++k, da += s.K * kTile, go += kTile) {
-          T d[kTile];
           if (s.has_offset)
             row_set(d, da + s.kin * kTile);
           else
@@ -385,6 +427,14 @@ void backward_grid_kernel(const SliceShape& s, const T* guide, const T* input,
 }
 
 }  // namespace
+
+template <typename T>
+Kernels<T> kernels() {
+  return {forward_kernel<T>, backward_pixels_kernel<T>, backward_grid_kernel<T>};
+}
+template Kernels<float> kernels<float>();
+template Kernels<double> kernels<double>();
+
 }  // namespace BS_CPU_ISA
 }  // namespace cpu
 }  // namespace bilateral_slice
