@@ -119,10 +119,11 @@ void pixels_from_rows(const T* rows, int64_t C, T* pix) {
     for (int64_t c = 0; c < C; ++c) pix[j * C + c] = rows[c * kTile + j];
 }
 
+#if BS_CPU_AVX512 || BS_CPU_AVX2
+// dst[i*ds + k] = src[k*ss + i] for a kBlock x kBlock float block, through registers.
 #if BS_CPU_AVX512
-// dst[i*ds + k] = src[k*ss + i] for a 16x16 float block, through registers: a quarter
-// of an instruction per element instead of a scalar store each (kTile is 16 for this).
-[[gnu::always_inline]] inline void transpose16(const float* src, int64_t ss, float* dst, int64_t ds) {
+constexpr int64_t kBlock = 16;
+[[gnu::always_inline]] inline void transpose_block(const float* src, int64_t ss, float* dst, int64_t ds) {
   __m512 r[16], t[16];
   for (int i = 0; i < 16; ++i) r[i] = _mm512_loadu_ps(src + i * ss);
   for (int i = 0; i < 16; i += 2) {
@@ -147,28 +148,9 @@ void pixels_from_rows(const T* rows, int64_t C, T* pix) {
   }
   for (int i = 0; i < 16; ++i) _mm512_storeu_ps(dst + i * ds, r[i]);
 }
-
-template <>
-void rows_from_pixels<float>(const float* pix, int64_t C, float* rows) {
-  static_assert(kTile == 16, "the AVX-512 transpose works on 16x16 blocks");
-  int64_t c = 0;
-  for (; c + 16 <= C; c += 16) transpose16(pix + c, C, rows + c * kTile, kTile);
-  for (; c < C; ++c)
-    for (int64_t j = 0; j < kTile; ++j) rows[c * kTile + j] = pix[j * C + c];
-}
-template <>
-void pixels_from_rows<float>(const float* rows, int64_t C, float* pix) {
-  int64_t c = 0;
-  for (; c + 16 <= C; c += 16) transpose16(rows + c * kTile, kTile, pix + c, C);
-  for (; c < C; ++c)
-    for (int64_t j = 0; j < kTile; ++j) pix[j * C + c] = rows[c * kTile + j];
-}
-#endif
-
-#if BS_CPU_AVX2
-// dst[i*ds + k] = src[k*ss + i] for an 8x8 float block, through registers (the scalar
-// loops above were 40% of the grid gradient on an AVX2 CPU).
-[[gnu::always_inline]] inline void transpose8(const float* src, int64_t ss, float* dst, int64_t ds) {
+#else
+constexpr int64_t kBlock = 8;
+[[gnu::always_inline]] inline void transpose_block(const float* src, int64_t ss, float* dst, int64_t ds) {
   __m256 r[8], t[8];
   for (int i = 0; i < 8; ++i) r[i] = _mm256_loadu_ps(src + i * ss);
   for (int i = 0; i < 8; i += 2) {
@@ -187,21 +169,25 @@ void pixels_from_rows<float>(const float* rows, int64_t C, float* pix) {
   }
   for (int i = 0; i < 8; ++i) _mm256_storeu_ps(dst + i * ds, t[i]);
 }
+#endif
 
+// The float layouts' conversions by blocks of registers: a fraction of an instruction per
+// element instead of a scalar load and store each (the scalar loops were 40% of the grid
+// gradient's time on an AVX2 CPU); the channels past the last whole block as above.
 template <>
 void rows_from_pixels<float>(const float* pix, int64_t C, float* rows) {
-  static_assert(kTile == 16, "two 8x8 blocks per channel octet");
+  static_assert(kTile % kBlock == 0, "a tile is a whole number of blocks");
   int64_t c = 0;
-  for (; c + 8 <= C; c += 8)
-    for (int64_t j = 0; j < kTile; j += 8) transpose8(pix + j * C + c, C, rows + c * kTile + j, kTile);
+  for (; c + kBlock <= C; c += kBlock)
+    for (int64_t j = 0; j < kTile; j += kBlock) transpose_block(pix + j * C + c, C, rows + c * kTile + j, kTile);
   for (; c < C; ++c)
     for (int64_t j = 0; j < kTile; ++j) rows[c * kTile + j] = pix[j * C + c];
 }
 template <>
 void pixels_from_rows<float>(const float* rows, int64_t C, float* pix) {
   int64_t c = 0;
-  for (; c + 8 <= C; c += 8)
-    for (int64_t j = 0; j < kTile; j += 8) transpose8(rows + c * kTile + j, kTile, pix + j * C + c, C);
+  for (; c + kBlock <= C; c += kBlock)
+    for (int64_t j = 0; j < kTile; j += kBlock) transpose_block(rows + c * kTile + j, kTile, pix + j * C + c, C);
   for (; c < C; ++c)
     for (int64_t j = 0; j < kTile; ++j) pix[j * C + c] = rows[c * kTile + j];
 }
