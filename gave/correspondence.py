@@ -5,7 +5,7 @@ import torch
 import torch.nn.functional as F
 
 # The exact search computes the similarities of a block of queries to every reference in
-# one GEMM, then their top-2 (top2). Two layouts, chosen by _search:
+# one GEMM, then their top-2 (top2). Two layouts, chosen by the device in knn2:
 # - on a GPU, all views at once: blocks of CHUNK query rows (B x CHUNK x M);
 # - on a CPU, one view at a time, over the queries and references with depth only, the
 #   block transposed (references x queries: the GEMM runs about twice as fast in that
@@ -96,11 +96,6 @@ def search_per_view(query, ref, valid_query=None, valid_ref=None, chunk=None):
     return idx
 
 
-def _search(query):
-    """The layout of the search on query's device (see CHUNK)."""
-    return search_per_view if query.device.type == "cpu" else search_batched
-
-
 def knn2(query, ref, valid_ref=None, valid_query=None, chunk=None):
     """For each query feature (B, N, C) its two most similar reference features (B, M, C)
     by cosine similarity (inputs L2-normalised). Exact (of equal similarities the lower
@@ -112,7 +107,7 @@ def knn2(query, ref, valid_ref=None, valid_query=None, chunk=None):
     B, M = ref.shape[:2]
     with torch.no_grad():
         q, r = query.detach(), ref.detach()
-        if _search(query) is search_per_view:
+        if query.device.type == "cpu":  # the layouts of CHUNK's comment
             idx = search_per_view(q, r, valid_query, valid_ref, chunk)
         else:
             idx = search_batched(q, r, valid_ref, chunk or CHUNK)

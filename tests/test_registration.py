@@ -41,7 +41,7 @@ def brute_force_knn2(q, r, valid=None):
     return full.sort(dim=-1, descending=True, stable=True).indices[..., :2], full
 
 
-# knn2's two layouts (gave.correspondence._search picks by device), both run here on the CPU.
+# knn2's two layouts (it picks one by device), both run here on the CPU.
 SEARCHES = {"per view": lambda q, r, valid, chunk: search_per_view(q, r, None, valid, chunk),
             "batched": lambda q, r, valid, chunk: search_batched(q, r, valid, chunk or CHUNK)}
 
