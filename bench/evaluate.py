@@ -96,6 +96,7 @@ def run(checkpoint, data, device, limit=None, batch_size=8):
         dataset = Subset(dataset, range(min(limit, len(dataset))))
     method = evaluate.ModelMethod(load_model(checkpoint).to(device), "boost", 0)
     evaluate.evaluate({"m": method}, Subset(dataset, [0]), device, batch_size, progress=False)
+    method = evaluate.ModelMethod(method.model, "boost", 0)  # warm, but no frame features kept from the warm-up
     clock = _Clock(device)
     with _timed_stages(clock, method.model):
         start = time.perf_counter()
