@@ -4,6 +4,7 @@
   encoder   the GAVE encoder, fused against materialised slicing
   sweep     n_grid x n_group at op and encoder level, with plots (--quick)
   evaluate  gave.evaluate of one checkpoint on real held-out pairs, stage by stage
+  train     gave.train's step on real pairs: samples/s, peak memory, stage by stage
 
 Each prints Markdown and writes it, with the raw numbers as JSON, under
 bench/results/<machine>/ (the card or the CPU).
@@ -108,7 +109,80 @@ def _parser():
                     help="an evaluate_<device>.json of another checkout on this machine, shown beside this run")
     ev.add_argument("--baseline-label", default="baseline", help="what to call the baseline, e.g. its commit")
     ev.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
+    tr = sub.add_parser("train", help="gave.train's step on real pairs: samples/s, peak memory, stage by stage")
+    tr.add_argument("--device", default="cpu")
+    tr.add_argument("--root", default=SEVEN_SCENES,
+                    help="an RGB-D sequence in the 3DMatch layout (default: the shared 7-Scenes frames)")
+    tr.add_argument("--frames", type=_frames, default="0:0.7", help="the training part of the sequence")
+    tr.add_argument("--size", type=whole_number(16), default=128)
+    tr.add_argument("--batch-size", type=whole_number(1), default=8)
+    tr.add_argument("--model", default="gave", choices=("gave", "urr-rgb", "urr-rgbd"))
+    tr.add_argument("--workers", type=whole_number(0), default=4, help="data-loading processes of the real loader")
+    tr.add_argument("--precisions", default=None,
+                    help="float32,bfloat16 (default: both on CUDA, float32 on the CPU)")
+    tr.add_argument("--warmup", type=whole_number(0), default=5)
+    tr.add_argument("--repeat", type=whole_number(1), default=20)
+    tr.add_argument("--curve-steps", type=whole_number(0), default=0,
+                    help="also record the loss of an N-step run from the initial weights (plotted against "
+                         "the baseline's)")
+    tr.add_argument("--baseline", default=None, metavar="JSON",
+                    help="a train_<device>.json of another checkout on this machine, shown beside this run")
+    tr.add_argument("--baseline-label", default="baseline", help="what to call the baseline, e.g. its commit")
+    tr.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     return p
+
+
+def run_train(args):
+    import torch
+
+    from gave.config import DataConfig, TrainConfig
+
+    from . import system, train
+
+    baseline = _read_baseline("bench train", args.baseline)
+    device = torch.device(args.device)
+    precisions = (args.precisions.split(",") if args.precisions
+                  else list(train.PRECISIONS) if device.type == "cuda" else ["float32"])
+    unknown = [p for p in precisions if p not in train.PRECISIONS]
+    if unknown:
+        sys.exit(f"bench train: --precisions: unknown {unknown}; choose from {list(train.PRECISIONS)}")
+    if device.type != "cuda" and "bfloat16" in precisions:
+        sys.exit("bench train: --precisions bfloat16 is the trainer's --amp, which needs a CUDA device")
+    if not os.path.isdir(args.root):
+        sys.exit(f"bench train: --root: no folder {args.root} (the shared 7-Scenes frames are not beside this clone)")
+    info = system.describe(device)
+    config = TrainConfig(model=args.model, batch_size=args.batch_size, workers=args.workers,
+                         data=DataConfig(dataset="3dmatch", root=args.root, frames=args.frames, size=args.size))
+    result = train.run(config, device, precisions, args.warmup, args.repeat, args.curve_steps,
+                       progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True))
+    result.update(system=info, model=args.model, batch_size=args.batch_size, size=args.size, frames=args.frames,
+                  warmup=args.warmup, repeat=args.repeat, workers=args.workers)
+    title = (f"# gave.train's step ({device.type}): {args.model}, batch {args.batch_size}, {args.size}x{args.size}, "
+             f"{os.path.basename(os.path.normpath(args.root))} frames {args.frames}")
+    text = [title, "", system.markdown_header(info), "",
+            f"Medians of {args.repeat} steps after {args.warmup}; the real loader with {args.workers} workers.", "",
+            train.markdown(result, baseline, args.baseline_label), ""]
+    out = args.out or os.path.join(RESULTS, system.machine_slug(info))
+    stem = f"train_{device.type}"
+    if result.get("curve"):
+        os.makedirs(out, exist_ok=True)
+        train.plot_curves(result, baseline, args.baseline_label, os.path.join(out, stem + "_loss.png"))
+        text += [f"Loss curves of {args.curve_steps} steps (same seed and data): {stem}_loss.png", ""]
+    if baseline:
+        result["baseline"] = dict(baseline, label=args.baseline_label)
+    markdown = "\n".join(text)
+    print(markdown)
+    _write(out, stem, markdown, result)
+    system.write_text(out, info)
+
+
+def _read_baseline(command, path):
+    if not path:
+        return None
+    if not os.path.isfile(path):
+        sys.exit(f"{command}: --baseline: no file {path}")
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
 
 
 def run_evaluate(args):
@@ -122,12 +196,7 @@ def run_evaluate(args):
         sys.exit(f"bench evaluate: --checkpoint: no file {args.checkpoint}")
     if not os.path.isdir(args.root):
         sys.exit(f"bench evaluate: --root: no folder {args.root} (the shared 7-Scenes frames are not beside this clone)")
-    if args.baseline and not os.path.isfile(args.baseline):
-        sys.exit(f"bench evaluate: --baseline: no file {args.baseline}")
-    baseline = None
-    if args.baseline:
-        with open(args.baseline, encoding="utf-8") as f:
-            baseline = json.load(f)
+    baseline = _read_baseline("bench evaluate", args.baseline)
     device = torch.device(args.device)
     info = system.describe(device)
     data = DataConfig(dataset="3dmatch", root=args.root, frames=args.frames, size=args.size)
@@ -290,6 +359,8 @@ def main():
         run_sweep(args)
     elif args.command == "evaluate":
         run_evaluate(args)
+    elif args.command == "train":
+        run_train(args)
 
 
 if __name__ == "__main__":

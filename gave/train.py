@@ -35,6 +35,20 @@ def _step_generator(config, step, rank):
     return torch.Generator().manual_seed(config.seed * 1_000_003 + step * 7919 + rank)
 
 
+def training_step(net, optimiser, batch, config, step, rank=0):
+    """One optimisation step on a batch already on the device (bench train times this very
+    function); returns the model's output dict."""
+    out = net(batch["rgb0"], batch["depth0"], batch["rgb1"], batch["depth1"], batch["K"], Rt_gt=batch["Rt"],
+              supervised=config.supervised, generator=_step_generator(config, step, rank))
+    loss = out["loss"]
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"step {step}: the loss is {loss.item()}")
+    optimiser.zero_grad(set_to_none=True)
+    loss.backward()
+    optimiser.step()
+    return out
+
+
 class Logger:
     """CSV always, TensorBoard event files when tensorboard is installed (rank 0 only)."""
 
@@ -121,7 +135,7 @@ def resumed_config(config, given, source):
                                **{k: v for k, v in kept.items() if k != "resume"}), ckpt
 
 
-def _batches(dataset, config, world, rank, start_step):
+def batches(dataset, config, world, rank, start_step):
     """(step, batch) from start_step on: each epoch's order is DistributedSampler's for
     (seed, epoch), so a resumed run sees exactly the batches it would have seen."""
     per_epoch = len(dataset) // (config.batch_size * world)
@@ -139,7 +153,7 @@ def _batches(dataset, config, world, rank, start_step):
             step += 1
 
 
-def _to(batch, device):
+def to_device(batch, device):
     return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
@@ -218,16 +232,9 @@ def train(config, progress=True, dataset=None):
     start, done_samples = time.perf_counter(), 0
     try:
         if step < config.steps:
-            for step_now, batch in _batches(dataset, config, world, rank, step):
-                b = _to(batch, device)
-                out = net(b["rgb0"], b["depth0"], b["rgb1"], b["depth1"], b["K"], Rt_gt=b["Rt"],
-                          supervised=config.supervised, generator=_step_generator(config, step_now, rank))
+            for step_now, batch in batches(dataset, config, world, rank, step):
+                out = training_step(net, optimiser, to_device(batch, device), config, step_now, rank)
                 loss = out["loss"]
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(f"step {step_now}: the loss is {loss.item()}")
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                optimiser.step()
                 step = step_now + 1
                 done_samples += config.batch_size * world
                 rate = done_samples / (time.perf_counter() - start)

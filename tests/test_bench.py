@@ -124,3 +124,43 @@ def test_evaluate_benchmark_options_are_usage_errors(flag, value):
     proc = subprocess.run([sys.executable, "-m", "bench", "evaluate", flag, value], capture_output=True, text=True)
     assert proc.returncode == 2 and f"argument {flag}" in proc.stderr and "Traceback" not in proc.stderr
 
+
+
+@pytest.mark.skipif(not os.path.isdir(SHARED_7SCENES), reason=f"the shared 7-Scenes frames are not at {SHARED_7SCENES}")
+def test_train_benchmark_times_steps_stages_and_a_loss_curve(tmp_path):
+    """Real pairs through gave.train's step: both data paths timed, every stage took time and
+    the stages add up to the instrumented step; with itself as the baseline, the speed-up
+    columns and the loss plot of two equal curves (same seed, same data)."""
+    import json
+    import subprocess
+    import sys
+
+    from bench import train as bench_train
+
+    argv = [sys.executable, "-m", "bench", "train", "--size", "32", "--batch-size", "2", "--warmup", "1",
+            "--repeat", "2", "--workers", "0", "--curve-steps", "3"]
+    subprocess.run(argv + ["--out", str(tmp_path / "a")], check=True, capture_output=True)
+    first = json.loads((tmp_path / "a" / "train_cpu.json").read_text())
+    assert [(r["precision"], r["data"]) for r in first["rows"]] == [("float32", "fixed pairs"),
+                                                                    ("float32", "real loader")]
+    assert all(r["samples_per_s"] > 0 for r in first["rows"])
+    stages = first["stages"]["float32"]
+    assert all(stages[k] > 0 for k in bench_train.STAGES if k != "other")
+    assert sum(stages[k] for k in bench_train.STAGES) == pytest.approx(stages["instrumented step"])
+    assert len(first["curve"]) == 3
+    out = subprocess.run(argv + ["--out", str(tmp_path / "b"), "--baseline", str(tmp_path / "a" / "train_cpu.json"),
+                                 "--baseline-label", "first"], check=True, capture_output=True, text=True).stdout
+    second = json.loads((tmp_path / "b" / "train_cpu.json").read_text())
+    assert second["curve"] == first["curve"]
+    assert "| first samples/s | this samples/s | speed-up |" in out and "| backward: encoder |" in out
+    assert (tmp_path / "b" / "train_cpu_loss.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("flag, value", [("--precisions", "bfloat16"), ("--precisions", "half"),
+                                         ("--baseline", "none.json")])
+def test_train_benchmark_options_are_errors_that_name_them(flag, value):
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "bench", "train", flag, value], capture_output=True, text=True)
+    assert proc.returncode != 0 and flag in proc.stderr and "Traceback" not in proc.stderr
