@@ -9,7 +9,8 @@ import torch.nn.functional as F
 # - on a GPU, all views at once: blocks of CHUNK query rows (B x CHUNK x M);
 # - on a CPU, one view at a time, over the queries and references with depth only, the
 #   block transposed (references x queries: the GEMM runs about twice as fast in that
-#   shape with C = 32) and as wide as keeps it in the caches (CPU_BLOCK_BYTES).
+#   shape with C = 32) and as wide as keeps it in the caches (CPU_BLOCK_BYTES);
+#   correspondences takes both directions from one GEMM per block (search_both_per_view).
 CHUNK = 4096
 CPU_BLOCK_BYTES = 8 << 20
 # The top-2 pass: the maximum of each run of TILE values (one vectorised reduction over
@@ -96,6 +97,87 @@ def search_per_view(query, ref, valid_query=None, valid_ref=None, chunk=None):
     return idx
 
 
+def _row_tiles(rows, col_tiles, tiles):
+    """Similarities (n, TILE) of each row of rows (n, C) to the columns of its tile
+    tiles[i] of col_tiles (T, C, TILE), by one GEMM per tile over the rows sorted by tile,
+    at least 8 rows each (neighbours' rows fill up the rest: narrower GEMMs round some
+    sums otherwise)."""
+    n = rows.shape[0]
+    order = torch.argsort(tiles, stable=True)
+    by_tile = rows[order]
+    values = torch.empty(n, TILE, dtype=rows.dtype)
+    start = 0
+    for t, count in enumerate(torch.bincount(tiles, minlength=len(col_tiles)).tolist()):
+        if count == 0:
+            continue
+        first = max(0, min(start, n - (count + 7) // 8 * 8))
+        out = torch.mm(by_tile[first:first + (count + 7) // 8 * 8], col_tiles[t])
+        values[start:start + count] = out[start - first:start - first + count]
+        start += count
+    return values.index_copy_(0, order, values.clone())
+
+
+def _top2_of_rows(rows, cols_t, tile_max):
+    """top2 along dim 1 of rows @ cols_t from its tile maxima (n, tiles), the two tiles it
+    needs recomputed (_row_tiles); rows whose recomputed maximum is not their tile maximum
+    bit for bit are searched over every column instead."""
+    M = cols_t.shape[1]
+    offsets = torch.arange(TILE)
+    # The columns tile by tile (T, C, TILE), the short last one repeating its last column.
+    col_tiles = cols_t[:, (torch.arange(tile_max.shape[1] * TILE)).clamp_max(M - 1)]
+    col_tiles = col_tiles.unflatten(1, (-1, TILE)).transpose(0, 1).contiguous()
+    win = tile_max.argmax(1, keepdim=True)
+    vals = _row_tiles(rows, col_tiles, win[:, 0])
+    pos = (win * TILE + offsets).clamp_max(M - 1)
+    first = pos.gather(1, vals.argmax(1, keepdim=True))
+    rest = vals.masked_fill(pos == first, float("-inf"))
+    runner_up = tile_max.scatter(1, win, rest.amax(1, keepdim=True)).argmax(1, keepdim=True)
+    vals2 = _row_tiles(rows, col_tiles, runner_up[:, 0])
+    pos2 = (runner_up * TILE + offsets).clamp_max(M - 1)
+    second = pos2.gather(1, vals2.masked_fill(pos2 == first, float("-inf")).argmax(1, keepdim=True))
+    idx = torch.cat([first, second], 1)
+    odd = (vals.amax(1) != tile_max.gather(1, win)[:, 0]).nonzero()[:, 0]
+    if len(odd):
+        idx[odd] = top2(torch.mm(rows[odd], cols_t), dim=1)
+    return idx
+
+
+def search_both_per_view(a, b, valid_a=None, valid_b=None, chunk=None):
+    """search_per_view(a, b, valid_a, valid_b) and search_per_view(b, a, valid_b, valid_a)
+    from one GEMM per block (b's features x a block of a's, `chunk` of them rounded to
+    whole tiles): the block's top-2 along its columns gives a's matches; the maxima of its
+    rows' TILE-column runs, kept across the blocks, give b's, with the two tiles each b
+    feature needs computed again (_top2_of_rows). The matches are the two searches'
+    wherever the GEMM gives a.b and b.a the same bits (tests compare them)."""
+    B, N = a.shape[:2]
+    idx_ab = torch.zeros(B, N, 2, dtype=torch.long)
+    idx_ba = torch.zeros(B, b.shape[1], 2, dtype=torch.long)
+    for v in range(B):
+        qa = torch.arange(N) if valid_a is None else valid_a[v].nonzero().squeeze(1)
+        qb = torch.arange(b.shape[1]) if valid_b is None else valid_b[v].nonzero().squeeze(1)
+        if len(qa) < 2 or len(qb) < 2:
+            one = lambda x: None if x is None else x[v:v + 1]  # noqa: E731
+            idx_ab[v] = search_per_view(a[v:v + 1], b[v:v + 1], one(valid_a), one(valid_b))[0]
+            idx_ba[v] = search_per_view(b[v:v + 1], a[v:v + 1], one(valid_b), one(valid_a))[0]
+            continue
+        fb = b[v, qb]
+        a_t = a[v, qa].t().contiguous()
+        width = max(TILE, (chunk or _columns(a, len(qb))) // TILE * TILE)  # whole tiles a block
+        block = torch.empty(len(qb) * min(width, len(qa)), dtype=a.dtype)
+        tile_max = torch.empty(len(qb), -(-len(qa) // TILE), dtype=a.dtype)
+        for start in range(0, len(qa), width):
+            cols = a_t[:, start:start + width]
+            s = torch.mm(fb, cols, out=block[:len(qb) * cols.shape[1]].view(len(qb), -1))  # (b, a block)
+            idx_ab[v, qa[start:start + width]] = qb[top2(s, dim=0)]
+            whole = cols.shape[1] // TILE * TILE
+            t0 = start // TILE
+            tile_max[:, t0:t0 + whole // TILE] = s[:, :whole].unflatten(1, (-1, TILE)).amax(2)
+            if whole < cols.shape[1]:
+                tile_max[:, t0 + whole // TILE] = s[:, whole:].amax(1)
+        idx_ba[v, qb] = qa[_top2_of_rows(fb, a_t, tile_max)]
+    return idx_ab, idx_ba
+
+
 def knn2(query, ref, valid_ref=None, valid_query=None, chunk=None):
     """For each query feature (B, N, C) its two most similar reference features (B, M, C)
     by cosine similarity (inputs L2-normalised). Exact (of equal similarities the lower
@@ -113,9 +195,15 @@ def knn2(query, ref, valid_ref=None, valid_query=None, chunk=None):
             idx = search_batched(q, r, valid_ref, chunk or CHUNK)
             if valid_query is not None:
                 idx = idx.masked_fill(~valid_query[..., None], 0)
-    # The two similarities again, differentiably, from the chosen rows only.
+    return chosen_similarities(query, ref, idx), idx
+
+
+def chosen_similarities(query, ref, idx):
+    """The similarities (B, N, 2) of the queries to their matches idx, differentiably,
+    from the chosen rows only."""
+    B = ref.shape[0]
     picked = ref.gather(1, idx.reshape(B, -1, 1).expand(-1, -1, ref.shape[2])).reshape(*idx.shape, -1)
-    return (query[:, :, None, :] * picked).sum(-1), idx
+    return (query[:, :, None, :] * picked).sum(-1)
 
 
 def ratio_weight(sim):
@@ -133,9 +221,14 @@ def correspondences(feat0, feat1, valid0, valid1, top=200):
     f0 = F.normalize(feat0.reshape(B, C, -1).transpose(1, 2), dim=-1)
     f1 = F.normalize(feat1.reshape(B, C, -1).transpose(1, 2), dim=-1)
     v0, v1 = valid0.reshape(B, -1), valid1.reshape(B, -1)
+    if feat0.device.type == "cpu":  # both directions from one GEMM per block
+        with torch.no_grad():
+            idx01, idx10 = search_both_per_view(f0.detach(), f1.detach(), v0, v1)
+        matches = ((chosen_similarities(f0, f1, idx01), idx01), (chosen_similarities(f1, f0, idx10), idx10))
+    else:
+        matches = (knn2(f0, f1, v1, v0), knn2(f1, f0, v0, v1))
     out = []
-    for fa, fb, va, vb in ((f0, f1, v0, v1), (f1, f0, v1, v0)):
-        sim, idx = knn2(fa, fb, vb, va)
+    for (sim, idx), (va, vb) in zip(matches, ((v0, v1), (v1, v0))):
         w = ratio_weight(sim) * va * vb.gather(1, idx[..., 0])
         w_top, q = w.topk(top, dim=1)
         out.append((q, idx[..., 0].gather(1, q), w_top))

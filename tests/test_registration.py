@@ -10,7 +10,8 @@ import torch.nn.functional as F
 from gave.alignment import correspondence_loss, randomized_procrustes, weighted_procrustes
 from gave.checkpoint import load_model
 from gave.config import DataConfig
-from gave.correspondence import CHUNK, correspondences, knn2, ratio_weight, search_batched, search_per_view, top2
+from gave.correspondence import (CHUNK, TILE, _top2_of_rows, correspondences, knn2, ratio_weight, search_batched,
+                                 search_both_per_view, search_per_view, top2)
 from gave.data import build_dataset
 from gave.geometry import backproject, compose, invert, project, transform
 from gave.metrics import (chamfer, correspondence_accuracy, feature_match_recall, rotation_error,
@@ -105,6 +106,51 @@ def test_searches_break_ties_by_the_lower_reference_index(search, M):
     assert (idx[..., 0] < idx[..., 1])[best[..., 0] == best[..., 1]].all()
 
 
+@pytest.mark.parametrize("N, M", [(300, 2), (2, 300), (63, 65), (64, 64), (200, 1000), (1000, 129)])
+@pytest.mark.parametrize("chunk", [None, 1, 64, 130])
+@pytest.mark.parametrize("ties", [False, True])
+def test_both_directions_from_one_gemm_match_brute_force(N, M, chunk, ties):
+    """search_both_per_view's two directions against the oracle: validity on both sides
+    (unsearched queries get (0, 0)), blocks of whole tiles and a short last one, repeated
+    features (ties within and across tiles: the lower index first)."""
+    g = torch.Generator().manual_seed(N + M)
+    a = F.normalize(torch.randn(2, N, 4 if ties else 8, generator=g), dim=-1)
+    b = F.normalize(torch.randn(2, M, a.shape[-1], generator=g), dim=-1)
+    if ties:
+        b[0] = b[0, torch.randint(M, (M,), generator=g)]
+        a[0] = b[0, torch.randint(M, (N,), generator=g)]
+    va, vb = torch.rand(2, N, generator=g) > 0.2, torch.rand(2, M, generator=g) > 0.2
+    va[:, :2] = vb[:, :2] = True
+    ab, ba = search_both_per_view(a, b, va, vb, chunk)
+    for idx, q, r, vq, vr in ((ab, a, b, va, vb), (ba, b, a, vb, va)):
+        expected, _ = brute_force_knn2(q, r, vr)
+        assert torch.equal(idx[vq], expected[vq]) and (idx[~vq] == 0).all()
+
+
+def test_both_directions_of_a_view_with_too_few_valid_pixels_are_the_single_searches():
+    g = torch.Generator().manual_seed(9)
+    a, b = F.normalize(torch.randn(2, 40, 8, generator=g), dim=-1), F.normalize(torch.randn(2, 70, 8, generator=g), dim=-1)
+    va, vb = torch.ones(2, 40, dtype=torch.bool), torch.ones(2, 70, dtype=torch.bool)
+    va[0], vb[1] = False, False
+    va[0, 3] = True  # view 0: one valid pixel in a; view 1: none in b
+    ab, ba = search_both_per_view(a, b, va, vb)
+    assert torch.equal(ab, search_per_view(a, b, va, vb)) and torch.equal(ba, search_per_view(b, a, vb, va))
+
+
+def test_rows_whose_tile_maximum_disagrees_are_searched_over_every_column():
+    """The reverse direction trusts a recomputed tile only where its maximum is the tile
+    maximum the blocks recorded, bit for bit: a row given a wrong maximum elsewhere is
+    searched over all its columns and still gets the right matches."""
+    g = torch.Generator().manual_seed(2)
+    rows, cols_t = F.normalize(torch.randn(50, 8, generator=g), dim=-1), F.normalize(torch.randn(8, 300, generator=g), dim=0)
+    s = rows @ cols_t
+    tiles = -(-300 // TILE)
+    tile_max = torch.stack([s[:, t * TILE:(t + 1) * TILE].amax(1) for t in range(tiles)], 1)
+    tile_max[7, 2] = 5.0  # no similarity reaches 5: row 7's recomputed tile cannot agree
+    expected = s.sort(dim=1, descending=True, stable=True).indices[:, :2]
+    assert torch.equal(_top2_of_rows(rows, cols_t, tile_max), expected)
+
+
 @pytest.mark.parametrize("shape", [(5, 300), (300, 5), (2, 129, 3), (2, 1000)])
 def test_top2_along_any_dimension_matches_a_stable_sort(shape):
     g = torch.Generator().manual_seed(len(shape))
@@ -146,6 +192,23 @@ def test_knn2_gives_a_full_top_k_s_matches_and_weights_on_real_features():
         old_sim = (q[:, :, None] * r.gather(1, old.indices[..., :2].reshape(1, -1, 1).expand(-1, -1, 32))
                    .reshape(1, -1, 2, 32)).sum(-1)
         torch.testing.assert_close(ratio_weight(sim), ratio_weight(old_sim), rtol=0, atol=1e-6)
+
+
+@pytest.mark.skipif(not os.path.isdir(SHARED_7SCENES), reason=f"no 7-Scenes frames at {SHARED_7SCENES}")
+def test_both_directions_from_one_gemm_are_the_single_searches_on_real_features():
+    """The committed GAVE's features of three real held-out pairs (16k x 16k similarities
+    each): every valid pixel's two matches, both ways, are those of two searches."""
+    data = build_dataset(DataConfig(dataset="3dmatch", root=SHARED_7SCENES, frames="0.7:1"))
+    items = [data[i] for i in (0, 20, 40)]
+    model = load_model(COMMITTED_GAVE).eval()
+    with torch.no_grad():
+        feats = [F.normalize(model.features(torch.stack([it[f"rgb{k}"] for it in items]),
+                                            torch.stack([it[f"depth{k}"] for it in items])).flatten(2)
+                             .transpose(1, 2), dim=-1) for k in (0, 1)]
+    valid = [torch.stack([(it[f"depth{k}"] > 0).flatten() for it in items]) for k in (0, 1)]
+    ab, ba = search_both_per_view(feats[0], feats[1], valid[0], valid[1])
+    assert torch.equal(ab, search_per_view(feats[0], feats[1], valid[0], valid[1]))
+    assert torch.equal(ba, search_per_view(feats[1], feats[0], valid[1], valid[0]))
 
 
 def test_ratio_weight_is_one_minus_squared_distance_ratio():
