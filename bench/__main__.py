@@ -1,4 +1,4 @@
-"""python -m bench op | encoder | sweep | evaluate [--device cpu|cuda] ...   (see bench/README.md)
+"""python -m bench op | encoder | sweep | evaluate | train [--device cpu|cuda] ...   (see bench/README.md)
 
   op        the op, every backend side by side (--configs llt,hdrnet,llt-camera)
   encoder   the GAVE encoder, fused against materialised slicing

@@ -71,7 +71,7 @@ def test_save_atomic_keeps_the_old_checkpoint_when_writing_fails(tmp_path, monke
 def test_ctrl_c_leaves_a_usable_checkpoint(tmp_path, monkeypatch):
     out = str(tmp_path / "run")
     calls = {"n": 0}
-    real = train_mod._to
+    real = train_mod.to_device
 
     def interrupt_third_batch(batch, device):
         calls["n"] += 1
@@ -79,7 +79,7 @@ def test_ctrl_c_leaves_a_usable_checkpoint(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(batch, device)
 
-    monkeypatch.setattr(train_mod, "_to", interrupt_third_batch)
+    monkeypatch.setattr(train_mod, "to_device", interrupt_third_batch)
     with pytest.raises(KeyboardInterrupt):
         train(TrainConfig(**dict(TINY, checkpoint_every=100), steps=10, out=out), progress=False)
     monkeypatch.undo()
