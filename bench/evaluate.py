@@ -52,6 +52,19 @@ class _TimedItems(Dataset):
 
 
 @contextlib.contextmanager
+def applied(patches, hooks):
+    """The patches in force and the module hooks kept until the block ends."""
+    with contextlib.ExitStack() as stack:
+        for p in patches:
+            stack.enter_context(p)
+        try:
+            yield
+        finally:
+            for h in hooks:
+                h.remove()
+
+
+@contextlib.contextmanager
 def _timed_stages(clock, model):
     import gave.metrics
     import gave.pipeline
@@ -73,14 +86,8 @@ def _timed_stages(clock, model):
                                    ("randomized_procrustes", "alignment"))]
     patches += [mock.patch.object(gave.metrics, name, clock.timed("metrics", getattr(gave.metrics, name)))
                 for name in METRICS]
-    with contextlib.ExitStack() as stack:
-        for p in patches:
-            stack.enter_context(p)
-        try:
-            yield
-        finally:
-            for h in hooks:
-                h.remove()
+    with applied(patches, hooks):
+        yield
 
 
 def run(checkpoint, data, device, limit=None, batch_size=8):

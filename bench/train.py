@@ -24,7 +24,7 @@ from unittest import mock
 
 import torch
 
-from .evaluate import _Clock
+from .evaluate import _Clock, applied
 
 STAGES = ("depth preprocessing", "encoder forward", "correspondences (k-NN)", "alignment", "rendering", "losses",
           "backward: losses to features", "backward: encoder", "optimizer", "other")
@@ -87,14 +87,8 @@ def _timed_stages(clock, model, optimiser):
                 for name in LOSSES]
     patches += [mock.patch.object(torch.Tensor, "backward", timed_backward),
                 mock.patch.object(optimiser, "step", clock.timed("optimizer", optimiser.step))]
-    with contextlib.ExitStack() as stack:
-        for p in patches:
-            stack.enter_context(p)
-        try:
-            yield
-        finally:
-            for h in hooks:
-                h.remove()
+    with applied(patches, hooks):
+        yield
 
 
 def _sync(device):
