@@ -21,11 +21,11 @@ METRICS = ("rotation_error", "translation_error", "chamfer", "correspondence_acc
            "summary")
 
 
-class _Clock:
+class Clock:
     """Seconds per stage; on CUDA each timed call is bracketed by synchronisations."""
 
-    def __init__(self, device):
-        self.seconds = dict.fromkeys(STAGES, 0.0)
+    def __init__(self, device, stages=STAGES):
+        self.seconds = dict.fromkeys(stages, 0.0)
         self.sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
 
     def timed(self, stage, fn):
@@ -104,7 +104,7 @@ def run(checkpoint, data, device, limit=None, batch_size=8):
     method = evaluate.ModelMethod(load_model(checkpoint).to(device), "boost", 0)
     evaluate.evaluate({"m": method}, Subset(dataset, [0]), device, batch_size, progress=False)
     method = evaluate.ModelMethod(method.model, "boost", 0)  # warm, but no frame features kept from the warm-up
-    clock = _Clock(device)
+    clock = Clock(device)
     with _timed_stages(clock, method.model):
         start = time.perf_counter()
         metrics = evaluate.evaluate({"m": method}, _TimedItems(dataset, clock), device, batch_size)["m"]

@@ -24,7 +24,7 @@ from unittest import mock
 
 import torch
 
-from .evaluate import _Clock, applied
+from .evaluate import Clock, applied
 
 STAGES = ("depth preprocessing", "encoder forward", "correspondences (k-NN)", "alignment", "rendering", "losses",
           "backward: losses to features", "backward: encoder", "optimizer", "other")
@@ -132,8 +132,7 @@ def _stage_ms(model, optimiser, batch, config, device, repeat):
     """Milliseconds per step of each stage, the mean of `repeat` instrumented steps."""
     from gave.train import training_step
 
-    clock = _Clock(device)
-    clock.seconds = dict.fromkeys(STAGES, 0.0)
+    clock = Clock(device, STAGES)
     with _timed_stages(clock, model, optimiser):
         _sync(device)
         t0 = time.perf_counter()
