@@ -5,6 +5,7 @@
   sweep     n_grid x n_group at op and encoder level, with plots (--quick)
   evaluate  gave.evaluate of one checkpoint on real held-out pairs, stage by stage
   train     gave.train's step on real pairs: samples/s, peak memory, stage by stage
+  identity  digests of the op's outputs and gradients, to compare two builds bit for bit
 
 Each prints Markdown and writes it, with the raw numbers as JSON, under
 bench/results/<machine>/ (the card or the CPU).
@@ -125,11 +126,54 @@ def _parser():
     tr.add_argument("--curve-steps", type=whole_number(0), default=0,
                     help="also record the loss of an N-step run from the initial weights (plotted against "
                          "the baseline's)")
+    tr.add_argument("--profile", action="store_true",
+                    help="also torch.profiler of fixed-pairs float32 steps: top kernels, launches and host "
+                         "synchronisations per step (train_<device>_profile.md)")
     tr.add_argument("--baseline", default=None, metavar="JSON",
                     help="a train_<device>.json of another checkout on this machine, shown beside this run")
     tr.add_argument("--baseline-label", default="baseline", help="what to call the baseline, e.g. its commit")
     tr.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
+    idn = sub.add_parser("identity", help="digests of the native op's outputs and gradients (bit identity of builds)")
+    idn.add_argument("--device", default="cpu")
+    idn.add_argument("--out", default=None, metavar="JSON", help="where this build's digests go")
+    idn.add_argument("--compare", nargs=2, default=None, metavar=("OLD", "NEW"),
+                     help="two digest files: write the table of what differs (to --markdown)")
+    idn.add_argument("--labels", default="old,new", help="what to call OLD and NEW in the table")
+    idn.add_argument("--markdown", default=None, metavar="MD", help="with --compare: where the table goes")
     return p
+
+
+def run_identity(args):
+    from . import identity
+
+    if args.compare:
+        old, new = (_read_baseline("bench identity", path) for path in args.compare)
+        labels = args.labels.split(",")
+        if len(labels) != 2:
+            sys.exit("bench identity: --labels: expected OLD,NEW")
+        verdict, table = identity.compare(old["digests"], new["digests"])
+        markdown = "\n".join([f"# Bit identity of the native op: {labels[1]} against {labels[0]}", "",
+                               f"Devices: {old['system'].get('gpu') or old['system']['cpu']} (both runs). "
+                               f"{labels[0]}: commit {old['system'].get('commit')}; {labels[1]}: commit "
+                               f"{new['system'].get('commit')}.", "", verdict, "", table, ""])
+        print(markdown)
+        if args.markdown:
+            with open(args.markdown, "w", encoding="utf-8") as f:
+                f.write(markdown)
+        sys.exit(0 if verdict.startswith("All") else 1)
+    if not args.out:
+        sys.exit("bench identity: give --out JSON (this build's digests) or --compare OLD NEW")
+    import torch
+
+    from . import system
+
+    device = torch.device(args.device)
+    result = {"system": system.describe(device), "bilateral_slice": identity.bilateral_slice.__file__,
+              "digests": identity.digests(device, progress=lambda m: print(f"[bench] {m}", file=sys.stderr))}
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w", encoding="utf-8") as f:
+        json.dump(result, f, indent=2)
+    print(f"[bench] wrote {len(result['digests'])} cases to {args.out}", file=sys.stderr)
 
 
 def run_train(args):
@@ -174,6 +218,12 @@ def run_train(args):
     print(markdown)
     _write(out, stem, markdown, result)
     system.write_text(out, info)
+    if args.profile:
+        prof = train.profile(config, device, progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True))
+        markdown = "\n".join([title + ": profile", "", system.markdown_header(info), "",
+                               train.profile_markdown(prof), ""])
+        print(markdown)
+        _write(out, stem + "_profile", markdown, dict(prof, system=info))
 
 
 def _read_baseline(command, path):
@@ -361,6 +411,8 @@ def main():
         run_evaluate(args)
     elif args.command == "train":
         run_train(args)
+    elif args.command == "identity":
+        run_identity(args)
 
 
 if __name__ == "__main__":

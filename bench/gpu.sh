@@ -1,34 +1,135 @@
 #!/usr/bin/env bash
-# The GPU side of the project on a CUDA machine: build the extension for the card in use,
-# run the CUDA tests, then the op benchmark (and, with --train, a short training run whose
-# throughput lands beside it). Results go to bench/results/<card>/ unless --out says where.
-#   bash bench/gpu.sh [--no-tests] [--no-bench] [--train] [--out DIR]
+# Everything that waits for a card, in one run on a CUDA machine, most valuable first. Each
+# step writes its results under --out as soon as they exist, so a run cut short keeps what it
+# had; a step that fails is noted in gpu_run.md and the next one runs.
+#   bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,op,evaluate,train] [--carry DIR]
+#        [--archive FILE.tar.gz] [--dry-run]
+# --archive: after every step, the whole --out folder as one archive (where only a few files
+#   may come back from the machine).
+# --dry-run (any machine): lists the commands each step would run, in gpu_run.md, running none.
+# The carry folder is what bench/gpu_prepare.sh made on a CPU machine (the baselines, the
+# frames, fused-bilagrid's source); its manifest names the commits.
+#   build     this tree for the card in use (pip -e), the op baseline's build beside it and
+#             fused-bilagrid, in parallel
+#   tests     the CUDA tests with BILATERAL_SLICE_REQUIRE=native: tests_cuda.md
+#   identity  the native op's bits, baseline build against this one: identity_cuda.md
+#   op        bench op --compile-reference with the baseline's rows and fused-bilagrid's: op_cuda.md
+#   evaluate  bench evaluate against the evaluate baseline's gave: evaluate_cuda.md
+#   train     bench train (--curve-steps 300, --profile) against the train baseline's gave:
+#             train_cuda.md, train_cuda_loss.png, train_cuda_profile.md
 set -uo pipefail
 cd "$(dirname "$0")/.."
-run_tests=1 run_bench=1 run_train=0 out=""
+clone=$(pwd)
+out="" carry=.device_carry steps=build,tests,identity,op,evaluate,train dry=0 archive=""
+usage="usage: bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,op,evaluate,train] [--carry DIR] [--archive FILE] [--dry-run]"
 while [ $# -gt 0 ]; do
+  [ "$1" = --dry-run ] && { dry=1; shift; continue; }
+  [ $# -ge 2 ] || { echo "$usage" >&2; exit 2; }
   case "$1" in
-    --no-tests) run_tests=0 ;;
-    --no-bench) run_bench=0 ;;
-    --train) run_train=1 ;;
-    --out) out="$2"; shift ;;
-    *) echo "usage: bash bench/gpu.sh [--no-tests] [--no-bench] [--train] [--out DIR]" >&2; exit 2 ;;
+    --out) out="$2" ;;
+    --steps) steps="$2" ;;
+    --carry) carry="$2" ;;
+    --archive) archive="$2" ;;
+    *) echo "$usage" >&2; exit 2 ;;
   esac
-  shift
+  shift 2
 done
-arch=$(python -c "import torch; m, n = torch.cuda.get_device_capability(); print(f'{m}{n}')") || exit 1
-export BILATERAL_SLICE_CUDA_ARCHS=${BILATERAL_SLICE_CUDA_ARCHS:-$arch}
-python -m pip install -q --no-build-isolation --no-deps -e . || exit 1
-out=${out:-$(python -c "from bench import system; import torch; print('bench/results/' + system.machine_slug(system.describe(torch.device('cuda'))))")}
-mkdir -p "$out"
-if [ $run_tests = 1 ]; then
-  BILATERAL_SLICE_REQUIRE=native python -m pytest -q tests -k "cuda or nonfinite" 2>&1 | tee "$out/tests_summary.txt" | tail -5
+for s in ${steps//,/ }; do
+  case "$s" in build|tests|identity|op|evaluate|train) ;; *) echo "gpu.sh: --steps: unknown step $s" >&2; exit 2 ;; esac
+done
+[ -f "$carry/manifest.sh" ] || { echo "gpu.sh: no $carry/manifest.sh: run bash bench/gpu_prepare.sh first" >&2; exit 2; }
+source "$carry/manifest.sh"
+carry=$(cd "$carry" && pwd)
+if [ $dry = 1 ]; then
+  arch=90 card="(dry run)"
+  out=${out:-$(mktemp -d)}
+else
+  arch=$(python -c "import torch; m, n = torch.cuda.get_device_capability(); print(f'{m}{n}')") ||
+    { echo "gpu.sh: torch sees no CUDA device" >&2; exit 1; }
+  card=$(python -c "import torch; print(torch.cuda.get_device_name())")
+  out=${out:-bench/results/$(echo "$card" | sed -E 's/[^A-Za-z0-9._-]+/-/g; s/^-+|-+$//g')}
 fi
-if [ $run_bench = 1 ]; then
-  python -m bench op --device cuda --compile-reference --out "$out"
+export BILATERAL_SLICE_CUDA_ARCHS=$arch MAX_JOBS=${MAX_JOBS:-16} PYTHONUNBUFFERED=1
+mkdir -p "$out" && out=$(cd "$out" && pwd)
+frames="$carry/$FRAMES"
+fused_path=${FUSED_BILAGRID:+$carry/fused-bilagrid}
+wants() { [[ ",$steps," == *",$1,"* ]]; }
+log() {
+  echo "| $1 | $2 | $3 |" >> "$out/gpu_run.md"; echo "[gpu.sh] $1: $2 ($3)" >&2
+  if [ -n "$archive" ]; then  # written whole, then renamed: a run cut short leaves the last one
+    tar -czf "$archive.tmp" -C "$(dirname "$out")" "$(basename "$out")" && mv "$archive.tmp" "$archive"
+  fi
+}
+run_step() {  # run_step NAME SECONDS COMMAND...: timed, limited, logged
+  local name=$1 limit=$2 t0=$SECONDS rc
+  shift 2
+  if [ $dry = 1 ]; then log "$name" "would run: (in $(pwd)) $*" "limit $limit s"; return 0; fi
+  timeout "$limit" "$@" > "$out/$name.log" 2>&1
+  rc=$?
+  log "$name" "$([ $rc = 0 ] && echo ok || ([ $rc = 124 ] && echo "cut at ${limit} s" || echo "failed, exit $rc"))" "$((SECONDS - t0)) s"
+  return $rc
+}
+{ echo "# bench/gpu.sh on $card, $(date -u +%Y-%m-%dT%H:%MZ)"; echo
+  echo "Tree $COMMIT; op baseline $OP_BASELINE, evaluate baseline $EVALUATE_BASELINE, train baseline $TRAIN_BASELINE, fused-bilagrid ${FUSED_BILAGRID:-absent}."; echo
+  echo "| step | outcome | wall |"; echo "|---|---|---|"; } > "$out/gpu_run.md"
+[ $dry = 1 ] || nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv > "$out/nvidia-smi.txt" 2>&1
+
+build_all() {
+  python -m pip install -q --no-build-isolation --no-deps -e . > "$out/build_this.log" 2>&1 &
+  local this=$!
+  (cd "$carry/op-baseline" && python setup.py -q build_ext --inplace) > "$out/build_baseline.log" 2>&1 &
+  local base=$!
+  if [ -n "$fused_path" ]; then
+    (cd "$fused_path" && python setup.py -q build_ext --inplace) > "$out/build_fused_bilagrid.log" 2>&1 || echo "fused-bilagrid did not build (its rows are left out)" >&2 &
+  fi
+  wait $base || echo "the baseline build failed" >&2
+  wait $this
+  local rc=$?
+  wait
+  python -c "import bilateral_slice._extension as e; assert e.HAS_CUDA, e.UNAVAILABLE_REASON" || return 1
+  return $rc
+}
+
+wants build && { run_step build 300 build_all || { echo "gpu.sh: this tree did not build (see $out/build_this.log)" >&2; exit 1; }; }
+
+if wants tests; then
+  BENCH_COMMIT=$COMMIT BILATERAL_SLICE_REQUIRE=native run_step tests 240 \
+    python -m pytest -q -p no:cacheprovider tests -k "(cuda or nonfinite) and not on_host" --junitxml "$out/tests_cuda.xml"
+  [ $dry = 1 ] || python -m bench.junit "$out/tests_cuda.xml" --out "$out/tests_cuda.md" --commit "$COMMIT" > /dev/null
 fi
-if [ $run_train = 1 ]; then
-  run=$(mktemp -d)
-  python -m gave.train --device cuda --steps 100 --out "$run/train" 2>&1 | tee "$out/train_smoke.log" | tail -3
-  rm -rf "$run"
+
+if wants identity; then
+  BENCH_COMMIT=$COMMIT run_step identity_this 120 python -m bench identity --device cuda --out "$out/identity_this.json"
+  (cd "$carry/op-baseline" && BENCH_COMMIT=$OP_BASELINE PYTHONPATH="$clone" run_step identity_baseline 120 \
+    python -m bench identity --device cuda --out "$out/identity_baseline.json")
+  if [ $dry = 0 ]; then
+    python -m bench identity --compare "$out/identity_baseline.json" "$out/identity_this.json" \
+      --labels "$OP_BASELINE,$COMMIT" --markdown "$out/identity_cuda.md" > /dev/null
+    log identity "$(sed -n 5p "$out/identity_cuda.md")" "-"
+  fi
 fi
+
+if wants op; then
+  (cd "$carry/op-baseline" && BENCH_COMMIT=$OP_BASELINE PYTHONPATH="$clone" run_step op_baseline 150 \
+    python -m bench op --device cuda --backends native --out "$out/op-baseline")
+  baseline_args=()
+  [ -f "$out/op-baseline/op_cuda.json" ] && baseline_args=(--baseline "$out/op-baseline/op_cuda.json" --baseline-label "$OP_BASELINE")
+  BENCH_COMMIT=$COMMIT PYTHONPATH="${fused_path:+$fused_path:}${PYTHONPATH:-}" run_step op 240 \
+    python -m bench op --device cuda --compile-reference "${baseline_args[@]}" --out "$out"
+fi
+
+if wants evaluate; then
+  (cd "$carry/evaluate-baseline" && BENCH_COMMIT=$EVALUATE_BASELINE PYTHONPATH="$clone" run_step evaluate_baseline 150 \
+    python -m bench evaluate --device cuda --root "$frames" --checkpoint "$clone/results/comparison-gpu-128px/gave_7scenes_seed0_fp16.pt" --out "$out/evaluate-baseline")
+  BENCH_COMMIT=$COMMIT run_step evaluate 150 python -m bench evaluate --device cuda --root "$frames" \
+    --baseline "$out/evaluate-baseline/evaluate_cuda.json" --baseline-label "$EVALUATE_BASELINE" --out "$out"
+fi
+
+if wants train; then
+  (cd "$carry/train-baseline" && BENCH_COMMIT=$TRAIN_BASELINE PYTHONPATH="$clone" run_step train_baseline 240 \
+    python -m bench train --device cuda --root "$frames" --curve-steps 300 --out "$out/train-baseline")
+  BENCH_COMMIT=$COMMIT run_step train 300 python -m bench train --device cuda --root "$frames" --curve-steps 300 \
+    --profile --baseline "$out/train-baseline/train_cuda.json" --baseline-label "$TRAIN_BASELINE" --out "$out"
+fi
+log all "done" "${SECONDS} s"
+cat "$out/gpu_run.md"

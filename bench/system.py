@@ -3,6 +3,7 @@
 import os
 import platform
 import re
+import subprocess
 
 import torch
 
@@ -25,9 +26,26 @@ def warp_version():
         return None
 
 
+def commit():
+    """The commit measured: BENCH_COMMIT where the run has no git (bench/gpu.sh sets it from
+    what bench/gpu_prepare.sh recorded), else git's HEAD, "+changes" when the tree differs."""
+    if os.environ.get("BENCH_COMMIT"):
+        return os.environ["BENCH_COMMIT"]
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        head = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head + ("+changes" if dirty else "")
+
+
 def describe(device):
     device = torch.device(device)
     info = {
+        "commit": commit(),
         "device": str(device),
         "cpu": cpu_name(),
         "cpu_threads": torch.get_num_threads(),

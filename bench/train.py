@@ -13,13 +13,19 @@ frames at 128x128, batch 8.
   outputs ("backward: losses to features") and from there ("backward: encoder"); the
   optimiser's step. Each timed call is bracketed by synchronisations, so their sum is
   above the plain step's time.
+- --profile: torch.profiler over a few fixed-pairs float32 steps: the kernels that take
+  the device's time, the launches per step, and the host synchronisations per step by
+  the line of code that asked for them (torch.cuda.set_sync_debug_mode's warnings).
 - --curve-steps N: the losses of an N-step run from the initial weights on the real loader,
   for the loss-curve plot against a baseline's.
 """
 
+import collections
 import contextlib
+import os
 import statistics
 import time
+import warnings
 from unittest import mock
 
 import torch
@@ -97,13 +103,19 @@ def _sync(device):
 
 
 def _fresh(config, device, amp):
+    """The model and optimiser gave.train starts with."""
+    import gave.train
     from gave.checkpoint import build_model
 
     torch.manual_seed(config.seed)
     model = build_model(config).to(device)
     model.amp = amp
     model.train()
-    optimiser = torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps, weight_decay=config.weight_decay)
+    make = getattr(gave.train, "make_optimiser", None)  # checkouts before it built Adam so
+    if make is None:
+        optimiser = torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps, weight_decay=config.weight_decay)
+    else:
+        optimiser = make(model, config, device)
     return model, optimiser
 
 
@@ -180,6 +192,68 @@ def run(config, device, precisions, warmup=5, repeat=20, curve_steps=0, progress
         progress(f"loss curve, {curve_steps} steps")
         result["curve"] = loss_curve(config, device, dataset, curve_steps)
     return result
+
+
+def profile(config, device, steps=3, top=20, progress=print):
+    """{"kernels": [(name, ms per step, calls per step)], "launches_per_step", "device_ms_per_step",
+    "wall_ms_per_step", "syncs": [(file:line, per step)]} of fixed-pairs float32 steps."""
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    from gave.data import build_dataset
+    from gave.train import to_device, training_step
+
+    dataset = build_dataset(config.data, seed=config.seed)
+    batch = to_device(torch.utils.data.default_collate([dataset[i] for i in range(config.batch_size)]), device)
+    model, optimiser = _fresh(config, device, False)
+    for step in range(3):  # warm-up: allocator, cuDNN's choices, lazy initialisation
+        training_step(model, optimiser, batch, config, step)
+    _sync(device)
+    cuda = device.type == "cuda"
+    progress(f"profiling {steps} steps")
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        if cuda:
+            torch.cuda.set_sync_debug_mode("warn")
+        try:
+            with torch_profile(activities=activities) as prof:
+                t0 = time.perf_counter()
+                for step in range(steps):
+                    training_step(model, optimiser, batch, config, 3 + step)
+                _sync(device)
+                wall = time.perf_counter() - t0
+        finally:
+            if cuda:
+                torch.cuda.set_sync_debug_mode(0)
+    syncs = collections.Counter(f"{_short_path(w.filename)}:{w.lineno}" for w in caught
+                                if "synchroniz" in str(w.message))
+    kernels = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
+    kernels.sort(key=lambda e: e.self_device_time_total, reverse=True)
+    return {"steps": steps, "wall_ms_per_step": 1e3 * wall / steps,
+            "device_ms_per_step": sum(e.self_device_time_total for e in kernels) / 1e3 / steps,
+            "launches_per_step": sum(e.count for e in kernels) / steps,
+            "kernels": [(e.key, e.self_device_time_total / 1e3 / steps, e.count / steps) for e in kernels[:top]],
+            "syncs": [(where, n / steps) for where, n in syncs.most_common()]}
+
+
+def _short_path(path):
+    parts = os.path.normpath(path).split(os.sep)
+    for root in ("gave", "bench", "torch"):
+        if root in parts:
+            return "/".join(parts[len(parts) - 1 - parts[::-1].index(root):])
+    return os.path.basename(path)
+
+
+def profile_markdown(p):
+    lines = [f"Per fixed-pairs float32 step ({p['steps']} steps profiled): {p['wall_ms_per_step']:.1f} ms of wall "
+             f"time, {p['device_ms_per_step']:.1f} ms of kernel time, {p['launches_per_step']:.0f} kernel launches, "
+             f"{sum(n for _, n in p['syncs']):.0f} host synchronisations.", "",
+             "| kernel | ms per step | launches per step |", "|---|---|---|"]
+    lines += [f"| `{name[:90]}` | {ms:.2f} | {n:.0f} |" for name, ms, n in p["kernels"]]
+    lines += ["", "| host synchronisation asked for at | per step |", "|---|---|"]
+    lines += [f"| {where} | {n:.0f} |" for where, n in p["syncs"]] or ["| (none) | 0 |"]
+    return "\n".join(lines)
 
 
 def loss_curve(config, device, dataset, steps):

@@ -164,3 +164,85 @@ def test_train_benchmark_options_are_errors_that_name_them(flag, value):
 
     proc = subprocess.run([sys.executable, "-m", "bench", "train", flag, value], capture_output=True, text=True)
     assert proc.returncode != 0 and flag in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_identity_digests_repeat_and_the_comparison_names_what_differs(monkeypatch):
+    from bench import identity
+
+    tiny = {"tiny": configs.OpConfig("tiny", 1, 4, 4, 2, False, "llt", 2, 2, 2, 8, 8)}
+    monkeypatch.setattr(identity.configs, "configs_for", lambda device_type: tiny)
+    monkeypatch.setattr(identity, "GAVE_SHAPES", {})
+    names = [name for name, _, _ in identity.cases("cpu")]
+    assert names == ["tiny offset=0 float32", "tiny offset=0 float64", "tiny offset=1 float32",
+                     "tiny offset=1 float64"]
+    if "native" not in available_backends("cpu"):
+        pytest.skip("the native backend is not built here")
+    first, second = identity.digests("cpu", progress=lambda m: None), identity.digests("cpu", progress=lambda m: None)
+    assert first == second
+    verdict, _ = identity.compare(first, second)
+    assert verdict == "All 4 cases give the same bits."
+    changed = {k: dict(v) for k, v in second.items()}
+    changed["tiny offset=1 float64"]["guide"] = "0" * 64
+    del changed["tiny offset=0 float32"]
+    verdict, table = identity.compare(first, changed)
+    assert verdict == "2 of 4 cases differ."
+    assert "| tiny offset=1 float64 | same | same | DIFFERENT | same |" in table
+    assert "| tiny offset=0 float32 | only in old |" in table
+
+
+def test_junit_summary_counts_each_file_and_names_failures(tmp_path):
+    from bench import junit
+
+    xml = tmp_path / "run.xml"
+    xml.write_text("""<?xml version="1.0"?><testsuites><testsuite name="pytest">
+<testcase classname="tests.test_cuda" name="test_a"/>
+<testcase classname="tests.test_cuda" name="test_b"><failure message="assert 1 == 2">trace</failure></testcase>
+<testcase classname="tests.test_nonfinite" name="test_c"><skipped message="no CUDA device visible"/></testcase>
+<testcase classname="tests.test_nonfinite" name="test_d"><skipped message="no CUDA device visible"/></testcase>
+</testsuite></testsuites>""")
+    text = junit.markdown(str(xml), commit="abc1234")
+    assert text.startswith("# CUDA tests at abc1234")
+    assert "| test_cuda.py | 1 | 1 | 0 | 0 |" in text and "| test_nonfinite.py | 0 | 0 | 0 | 2 |" in text
+    assert "| all | 1 | 1 | 0 | 2 |" in text
+    assert "- `test_cuda.py::test_b`: assert 1 == 2" in text
+    assert "| no CUDA device visible | 2 |" in text
+
+
+def test_gpu_prepare_gathers_the_carry_and_the_dry_run_lists_every_step(tmp_path):
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True).returncode:
+        pytest.skip("not a git checkout: bench/gpu_prepare.sh reads the baselines from git")
+    frames = tmp_path / "seq"
+    frames.mkdir()
+    (frames / "camera-intrinsics.txt").write_text("585 0 320\n0 585 240\n0 0 1\n")
+    carry, out = tmp_path / "carry", tmp_path / "out"
+    prep = subprocess.run(["bash", "bench/gpu_prepare.sh", "--carry", str(carry), "--op-baseline", "HEAD",
+                           "--evaluate-baseline", "HEAD", "--train-baseline", "HEAD", "--frames", str(frames)],
+                          cwd=root, capture_output=True, text=True, timeout=300)
+    assert prep.returncode == 0, prep.stderr
+    manifest = (carry / "manifest.sh").read_text()
+    assert "FRAMES=frames/seq" in manifest and "FUSED_BILAGRID=\n" in manifest
+    assert (carry / "op-baseline" / "csrc" / "bilateral_slice" / "ops.cpp").is_file()
+    assert (carry / "op-baseline" / "setup.py").is_file() and not (carry / "op-baseline" / "bench").exists()
+    for name in ("evaluate-baseline", "train-baseline"):
+        assert "def check_frames" in (carry / name / "gave" / "config.py").read_text()
+    assert (carry / "frames" / "seq" / "camera-intrinsics.txt").is_file()
+    bad = subprocess.run(["bash", "bench/gpu_prepare.sh", "--carry", "bench/not-ignored", "--frames", str(frames)],
+                         cwd=root, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "does not ignore" in bad.stderr
+    dry = subprocess.run(["bash", "bench/gpu.sh", "--dry-run", "--carry", str(carry), "--out", str(out),
+                          "--archive", str(tmp_path / "all.tar.gz")], cwd=root, capture_output=True, text=True,
+                         timeout=120)
+    assert dry.returncode == 0, dry.stderr
+    run = (out / "gpu_run.md").read_text()
+    for step in ("build", "tests", "identity_this", "identity_baseline", "op_baseline", "op", "evaluate_baseline",
+                 "evaluate", "train_baseline", "train"):
+        assert f"| {step} | would run: " in run
+    assert f"(in {carry / 'op-baseline'}) python -m bench identity --device cuda" in run
+    assert f"(in {carry / 'train-baseline'}) python -m bench train --device cuda --root {carry / 'frames' / 'seq'}" in run
+    assert (tmp_path / "all.tar.gz").stat().st_size > 0
+    wrong = subprocess.run(["bash", "bench/gpu.sh", "--dry-run", "--carry", str(carry), "--steps", "build,nope"],
+                           cwd=root, capture_output=True, text=True, timeout=60)
+    assert wrong.returncode == 2 and "unknown step nope" in wrong.stderr

@@ -1,0 +1,79 @@
+#!/usr/bin/env bash
+# On a CPU machine, before a GPU run: gathers what bench/gpu.sh needs into one folder that
+# travels with the tree to the card (git ignores it): the baselines' trees, fused-bilagrid's
+# source and the shared 7-Scenes frames. Nothing here needs a GPU.
+#   bash bench/gpu_prepare.sh [--carry DIR] [--op-baseline COMMIT] [--evaluate-baseline COMMIT]
+#        [--train-baseline COMMIT] [--frames DIR] [--fused-bilagrid GIT_DIR]
+# --op-baseline: the build the op's bit identity and table compare with (default: HEAD, the
+#   previous main when the tree holds kernel changes); --evaluate-baseline and
+#   --train-baseline: the gave of bench evaluate's and bench train's baseline rows (defaults:
+#   18f6a5b and af89881, the issues' references); --frames: a 3DMatch-layout sequence
+#   (default: ../shared/data/7scenes-redkitchen beside the clone); --fused-bilagrid: a git
+#   directory of github.com/harry7557558/fused-bilagrid (optional: its rows are left out
+#   without it).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+carry=.device_carry op_base=HEAD eval_base=18f6a5b train_base=af89881
+frames=../shared/data/7scenes-redkitchen fused=""
+usage="usage: bash bench/gpu_prepare.sh [--carry DIR] [--op-baseline C] [--evaluate-baseline C] [--train-baseline C] [--frames DIR] [--fused-bilagrid GIT_DIR]"
+while [ $# -gt 0 ]; do
+  [ $# -ge 2 ] || { echo "$usage" >&2; exit 2; }
+  case "$1" in
+    --carry) carry="$2" ;;
+    --op-baseline) op_base="$2" ;;
+    --evaluate-baseline) eval_base="$2" ;;
+    --train-baseline) train_base="$2" ;;
+    --frames) frames="$2" ;;
+    --fused-bilagrid) fused="$2" ;;
+    *) echo "$usage" >&2; exit 2 ;;
+  esac
+  shift 2
+done
+for c in "$op_base" "$eval_base" "$train_base"; do
+  git rev-parse --verify -q "$c^{commit}" >/dev/null || { echo "gpu_prepare: no commit $c here" >&2; exit 2; }
+done
+[ -d "$frames" ] || { echo "gpu_prepare: --frames: no folder $frames" >&2; exit 2; }
+[ -z "$fused" ] || git --git-dir "$fused" rev-parse -q --verify HEAD >/dev/null ||
+  { echo "gpu_prepare: --fused-bilagrid: $fused is not a git directory" >&2; exit 2; }
+case "$(realpath -m "$carry")/" in  # inside the clone it must be ignored (it is never committed)
+  "$(pwd)"/*) git check-ignore -q "$carry/x" ||
+    { echo "gpu_prepare: --carry: git does not ignore $carry (it must never be committed)" >&2; exit 2; } ;;
+esac
+
+tmp="$carry.tmp-$$"
+rm -rf "$tmp"
+mkdir -p "$tmp/op-baseline" "$tmp/evaluate-baseline" "$tmp/train-baseline" "$tmp/frames"
+trap 'rm -rf "$tmp"' EXIT
+# The op's baseline: the extension's sources and package, built there in the GPU run.
+parts=$(git ls-tree --name-only "$op_base" csrc bilateral_slice setup.py pyproject.toml MANIFEST.in)
+git archive "$op_base" $parts | tar -x -C "$tmp/op-baseline"
+# The other baselines: their gave only (bench and bilateral_slice come from this clone).
+git archive "$eval_base" gave | tar -x -C "$tmp/evaluate-baseline"
+git archive "$train_base" gave | tar -x -C "$tmp/train-baseline"
+for d in evaluate-baseline train-baseline; do  # gave.config.check_frames was _check_frames before 87c8674
+  grep -q "^def check_frames" "$tmp/$d/gave/config.py" || echo "check_frames = _check_frames" >> "$tmp/$d/gave/config.py"
+done
+cp -r "$frames" "$tmp/frames/$(basename "$frames")"
+if [ -n "$fused" ]; then
+  mkdir -p "$tmp/fused-bilagrid"
+  git --git-dir "$fused" archive HEAD | tar -x -C "$tmp/fused-bilagrid"
+  fused_commit=$(git --git-dir "$fused" rev-parse --short HEAD)
+fi
+dirty=$(git status --porcelain --untracked-files=no | head -1)
+cat > "$tmp/manifest.sh" <<EOF
+# Written by bench/gpu_prepare.sh on $(date -u +%Y-%m-%dT%H:%MZ); read by bench/gpu.sh.
+COMMIT=$(git rev-parse --short HEAD)${dirty:++changes}
+OP_BASELINE=$(git rev-parse --short "$op_base")
+EVALUATE_BASELINE=$(git rev-parse --short "$eval_base")
+TRAIN_BASELINE=$(git rev-parse --short "$train_base")
+FRAMES=frames/$(basename "$frames")
+FUSED_BILAGRID=${fused_commit:-}
+EOF
+rm -rf "$carry"
+mv "$tmp" "$carry"
+trap - EXIT
+size=$(du -sm "$carry" | cut -f1)
+tree=$(git ls-files -z --cached --others --exclude-standard | du -cm --files0-from=- 2>/dev/null | tail -1 | cut -f1)
+echo "gpu_prepare: $carry holds ${size} MiB; with the tree (${tree} MiB) $((size + tree)) MiB of the 64 MiB a call may carry"
+cat "$carry/manifest.sh"
+[ $((size + tree)) -lt 64 ] || { echo "gpu_prepare: too large to carry" >&2; exit 1; }
