@@ -195,14 +195,11 @@ def pixel_range(cell: int, size: int, cells: int):
 
 
 @wp.func
-def cell_weight(i0: int, i1: int, t: Any, cell: int):
-    """Weight of `cell` among a pixel's two taps on one axis (both may clamp onto it)."""
-    w = t - t
-    if i0 == cell:
-        w += type(t)(1.0) - t
-    if i1 == cell:
-        w += t
-    return w
+def tap_k(k: int, i0: int, i1: int, t: Any):
+    """Tap k (0: the lower, 1: the upper) of an axis' two: its index and weight."""
+    if k == 1:
+        return i1, t
+    return i0, type(t)(1.0) - t
 
 
 @wp.kernel
@@ -233,21 +230,26 @@ def backward_grid_kernel(guide: wp.array(dtype=Any, ndim=3), inp: wp.array(dtype
         g0 = guide[b, y, 0]
         one = type(g0)(1.0)
         y0, y1, ty = axis_tap(y, H, GH, one)
-        wy = cell_weight(y0, y1, ty, gy)
-        if wy != type(g0)(0.0):
-            for x in range(xlo, xhi + 1):
-                x0, x1, tx = axis_tap(x, W, GW, one)
-                wxy = wy * cell_weight(x0, x1, tx, gx)
-                if wxy != type(g0)(0.0):
-                    z0, z1, wz0, wz1, dw0, dw1 = depth_taps(guide[b, y, x], GD, llt)
-                    d = wxy * gout[b, co, y, x]
-                    for i in range(K):
-                        v = one
-                        if i < kin:
-                            v = inp[b, first_in + i, y, x]
-                        c = co * K + i
-                        partial[pb, c, z0, cell] = partial[pb, c, z0, cell] + wz0 * d * v
-                        partial[pb, c, z1, cell] = partial[pb, c, z1, cell] + wz1 * d * v
+        # Each of the pixel's taps that is this cell adds on its own (two where a tap is
+        # clamped onto it), also with weight zero, as the semantics read both taps: 0 * Inf
+        # and 0 * NaN are NaN there. A pixel whose taps miss the cell adds nothing.
+        for ky in range(2):
+            yk, wy = tap_k(ky, y0, y1, ty)
+            if yk == gy:
+                for x in range(xlo, xhi + 1):
+                    x0, x1, tx = axis_tap(x, W, GW, one)
+                    for kx in range(2):
+                        xk, wx = tap_k(kx, x0, x1, tx)
+                        if xk == gx:
+                            z0, z1, wz0, wz1, dw0, dw1 = depth_taps(guide[b, y, x], GD, llt)
+                            d = wy * wx * gout[b, co, y, x]
+                            for i in range(K):
+                                v = one
+                                if i < kin:
+                                    v = inp[b, first_in + i, y, x]
+                                c = co * K + i
+                                partial[pb, c, z0, cell] = partial[pb, c, z0, cell] + wz0 * d * v
+                                partial[pb, c, z1, cell] = partial[pb, c, z1, cell] + wz1 * d * v
 
 
 # Threads the kernels aim at on a GPU where images x channels x cells (or x pixels) give

@@ -11,6 +11,7 @@ tensor for a gradient that output_mask does not ask for.
 import torch
 
 from . import _extension
+from ._backends import WARP_DTYPES
 from ._checks import check_args, check_grad_output
 
 LIB = "bilateral_slice"
@@ -69,7 +70,7 @@ def warp_forward(grid: torch.Tensor, guide: torch.Tensor, input: torch.Tensor, g
                  has_offset: bool, mode: str) -> torch.Tensor:
     from . import _warp_kernels
 
-    check_args(grid, guide, input, groups, has_offset, mode)  # a public op: the same checks as the API
+    _check_warp_dtype(check_args(grid, guide, input, groups, has_offset, mode), grid)  # a public op: the API's checks
     return _warp_kernels.forward(grid, guide, input, groups, has_offset, mode)
 
 
@@ -79,9 +80,17 @@ def warp_backward(grad_output: torch.Tensor, grid: torch.Tensor, guide: torch.Te
                   output_mask: list[bool]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     from . import _warp_kernels
 
-    check_grad_output(grad_output, check_args(grid, guide, input, groups, has_offset, mode))
+    s = check_args(grid, guide, input, groups, has_offset, mode)
+    check_grad_output(grad_output, s)
+    _check_warp_dtype(s, grid)
     return _warp_kernels.backward(grad_output, grid, guide, input, groups, has_offset, mode,
                                   output_mask)
+
+
+def _check_warp_dtype(shape, grid):
+    if grid.dtype not in WARP_DTYPES:
+        raise TypeError(f"bilateral_slice: the warp kernels support {[str(d) for d in WARP_DTYPES]}, not "
+                        f"{grid.dtype} (backend='native' on CUDA or 'reference' take it)")
 
 
 _register(warp_forward, warp_backward)

@@ -7,7 +7,11 @@ values (NaN, Inf) therefore reach the same outputs and gradients on every backen
 The grid is interpolated separably: along x and then y by gathering the two clamped taps
 of each pixel column and row (index_select, weights broadcast), then along depth by
 gathering each pixel's two depth taps. Ordinary differentiable PyTorch throughout, so
-autograd gives its gradients, and its second derivatives too.
+autograd gives its gradients, and its second derivatives too. One detail of order: the
+guide's gradient is formed, as the kernels form it, from each coefficient's derivative in
+the guide (its taps' weight slopes times their values, summed first), then weighted by
+that coefficient's output gradient and input, so that infinities meet in the same sums
+(docs/semantics.md, "Non-finite values").
 """
 
 import torch
@@ -33,12 +37,39 @@ def _lerp_axis(grid, dim, size, cells):
     return grid.index_select(dim, i0) * w0.view(shape) + grid.index_select(dim, i1) * w1.view(shape)
 
 
+class _SlopeTimes(torch.autograd.Function):
+    """forward(position, slope) = (position - position's value) * slope, which is zero: the
+    first-order term of the coefficients in the depth position. Its value is an exact
+    zero (0 * Inf would be NaN), its gradient in the position sum(grad * slope) over the
+    coefficient channels. In first order, no gradient reaches the slope (it would be
+    0 * grad, NaN where grad is infinite); with create_graph the slope gets grad * 0, so
+    that second derivatives stay exact."""
+
+    generate_vmap_rule = True  # torch.func's transforms run through it (setup_context style)
+
+    @staticmethod
+    def forward(position, slope):
+        return slope.new_zeros(slope.shape)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(*inputs)
+
+    @staticmethod
+    def backward(ctx, grad):
+        position, slope = ctx.saved_tensors
+        grad_position = (grad * slope).sum(1, keepdim=True)
+        grad_slope = grad * (position - position.detach()) if torch.is_grad_enabled() else None
+        return grad_position, grad_slope
+
+
 def _depth_taps(guide, GD, mode):
-    """The two depth taps of every pixel, (B, 1, H, W) each: indices and weights, with the
-    kernels' derivatives with respect to the guide (+-GD a tap, also where the hdrnet
-    position is clamped: both taps then read one bin and cancel). A NaN guide reads bin 0
-    with NaN weights and NaN derivatives; in llt mode a tap outside the bins reads bin 0
-    with weight zero."""
+    """The two depth taps of every pixel, (B, 1, H, W) each: indices, weights and the
+    weights' slopes in the depth position, and that position (its slope in the guide is
+    GD, also where the hdrnet position is clamped: both taps then read one bin and
+    cancel). A NaN guide reads bin 0 with NaN weights and NaN slopes; in llt mode a tap
+    outside the bins reads bin 0 with weight and slope zero. The weights and slopes are
+    values only: the position carries the guide's gradient (slice_coefficients)."""
     gd = float(GD)
     z = guide[:, None] * gd - (0.0 if mode == "llt" else 0.5)
     zd = z.detach()
@@ -49,17 +80,18 @@ def _depth_taps(guide, GD, mode):
     zc = zd.clamp(-1.0, gd) + torch.where(torch.isfinite(zd), z - zd, zero)
     zc = zc + torch.where(nan, (z - zd) * torch.where(nan, zd, zero), zero)
     f = torch.floor(zc.detach())
-    t = zc - f
+    t = zc.detach() - f
     k = torch.where(nan, torch.zeros_like(f), f).long()
+    one = torch.where(nan, zd, torch.ones_like(zd))  # the slope of t: 1, NaN for a NaN guide
     if mode == "hdrnet":
         idx = (k.clamp(0, GD - 1), (k + 1).clamp(0, GD - 1))
-        w = (1 - t, t)
+        w, dw = (1 - t, t), (-one, one)
     else:
         outside = (zd <= -1) | (zd >= gd)
         in0, in1 = (k >= 0) & ~outside, (k + 1 < GD) & ~outside
         idx = (torch.where(in0, k, 0), torch.where(in1, k + 1, 0))
-        w = ((1 - t) * in0, t * in1)
-    return tuple(torch.where(nan, 0, i) for i in idx), w
+        w, dw = ((1 - t) * in0, t * in1), (-one * in0, one * in1)
+    return tuple(torch.where(nan, 0, i) for i in idx), w, dw, zc
 
 
 def slice_coefficients(grid, guide, mode):
@@ -67,9 +99,12 @@ def slice_coefficients(grid, guide, mode):
     B, Cg, GD, GH, GW = grid.shape
     H, W = guide.shape[-2:]
     up = _lerp_axis(_lerp_axis(grid, 4, W, GW), 3, H, GH)  # (B, Cg, GD, H, W)
-    (i0, i1), (w0, w1) = _depth_taps(guide, GD, mode)
+    (i0, i1), (w0, w1), (d0, d1), position = _depth_taps(guide, GD, mode)
     at = lambda i: up.gather(2, i[:, None].expand(B, Cg, 1, H, W))[:, :, 0]  # noqa: E731
-    return w0 * at(i0) + w1 * at(i1)
+    a0, a1 = at(i0), at(i1)
+    # The coefficients' value, and (exactly zero) their slope in the depth position times
+    # its change: the guide's gradient, per coefficient first (_SlopeTimes).
+    return w0 * a0 + w1 * a1 + _SlopeTimes.apply(position, d0 * a0 + d1 * a1)
 
 
 def apply_coefficients(coef, input, shape: SliceShape, has_offset):

@@ -4,7 +4,7 @@ only the asked-for gradients are computed."""
 import pytest
 import torch
 
-from bilateral_slice import bilateral_slice_apply
+from bilateral_slice import available_backends, bilateral_slice_apply
 
 from .conftest import FUSED
 
@@ -53,3 +53,20 @@ def test_guide_with_channel_axis_gets_gradient_of_its_shape(backend, device):
     out = bilateral_slice_apply(grid, guide, inp, groups=1, mode="llt", backend=backend)
     out.sum().backward()
     assert guide.grad.shape == guide.shape
+
+
+def test_function_transforms_run_on_the_reference_and_are_refused_by_the_fused_backends():
+    # docs/semantics.md: torch.func's transforms need the reference backend.
+    g = torch.Generator().manual_seed(5)
+    grid = torch.randn(1, 12, 2, 3, 3, generator=g, dtype=torch.float64)
+    guide = torch.rand(1, 5, 4, generator=g, dtype=torch.float64)
+    inp = torch.randn(1, 3, 5, 4, generator=g, dtype=torch.float64)
+    for mode in ("hdrnet", "llt"):
+        via_func = torch.func.grad(lambda u: bilateral_slice_apply(grid, u, inp, 1, True, mode, "reference").sum())(guide)
+        leaf = guide.clone().requires_grad_()
+        bilateral_slice_apply(grid, leaf, inp, 1, True, mode, "reference").sum().backward()
+        assert torch.equal(via_func, leaf.grad)
+    for backend in available_backends("cpu"):
+        if backend != "reference":
+            with pytest.raises(RuntimeError, match="functorch|torch.func|transforms"):
+                torch.func.grad(lambda x: bilateral_slice_apply(grid, guide, x, 1, True, "llt", backend).sum())(inp)

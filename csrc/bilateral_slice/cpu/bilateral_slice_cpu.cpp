@@ -1,4 +1,4 @@
-// The CPU implementation of bilateral_slice's operators: the kernels of kernels.h, compiled
+// The CPU implementation of bilateral_slice's operators: the kernels of kernels_impl.inc, compiled
 // for several x86-64 instruction sets, one translation unit each (kernels_<isa>.cpp: in
 // one file GCC inlined less in each copy; docs/design.md), and chosen at run time for the
 // CPU that loads the library, so that one build (a wheel) runs everywhere and fast where

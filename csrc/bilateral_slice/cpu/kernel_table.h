@@ -1,6 +1,6 @@
 // What the CPU kernels' translation units share: the table of one instruction set's
 // kernels, the instruction sets this build compiles (kernels_avx512.cpp, kernels_avx2.cpp,
-// kernels_baseline.cpp, one translation unit each), and every header kernels.h uses.
+// kernels_baseline.cpp, one translation unit each), and every header kernels_impl.inc uses.
 // Those headers are included here, before any #pragma GCC target region, so that none of
 // their inline code is compiled for an instruction set the CPU may lack.
 #pragma once
@@ -32,7 +32,7 @@ struct Kernels {
   void (*backward_grid)(const SliceShape&, const T*, const T*, const T*, T*);
 };
 
-// Each defined, for float and double, at the end of kernels.h in its ISA's unit.
+// Each defined, for float and double, at the end of kernels_impl.inc in its ISA's unit.
 #if BS_CPU_X86_CLONES
 namespace avx512 {
 template <typename T>

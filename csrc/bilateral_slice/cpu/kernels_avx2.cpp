@@ -1,4 +1,4 @@
-// kernels.h for AVX2 and FMA (Haswell, Zen and later).
+// kernels_impl.inc for AVX2 and FMA (Haswell, Zen and later).
 #include "kernel_table.h"
 
 #if BS_CPU_X86_CLONES
@@ -7,6 +7,6 @@
 #define BS_CPU_ISA avx2
 #define BS_CPU_AVX512 0
 #define BS_CPU_AVX2 1
-#include "kernels.h"
+#include "kernels_impl.inc"
 #pragma GCC pop_options
 #endif

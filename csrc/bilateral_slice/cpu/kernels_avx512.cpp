@@ -1,4 +1,4 @@
-// kernels.h for AVX-512 F/BW/DQ/VL/CD with AVX2 and FMA (Skylake-SP and later), 256-bit
+// kernels_impl.inc for AVX-512 F/BW/DQ/VL/CD with AVX2 and FMA (Skylake-SP and later), 256-bit
 // vectors preferred (as GCC tunes for those CPUs) with the 512-bit block transposes.
 #include "kernel_table.h"
 
@@ -12,7 +12,7 @@
 #define BS_CPU_ISA avx512
 #define BS_CPU_AVX512 1
 #define BS_CPU_AVX2 0
-#include "kernels.h"
+#include "kernels_impl.inc"
 #pragma GCC diagnostic pop
 #pragma GCC pop_options
 #endif

@@ -1,3 +1,7 @@
+// Not a header: the body of the CPU kernels, included once per instruction set, with no
+// include guard, after kernel_table.h and with BS_CPU_ISA (its namespace), BS_CPU_AVX512
+// and BS_CPU_AVX2 defined (kernels_<isa>.cpp does both).
+//
 // The CPU kernels of bilateral_slice (forward, backward_pixels, backward_grid), included
 // by one translation unit per instruction set (kernels_<isa>.cpp): each compiles them for
 // its ISA (its #pragma GCC target region) into namespace BS_CPU_ISA, with the table
@@ -32,12 +36,28 @@ inline T madd(T a, T b, T c) {
   return std::fma(a, b, c);
 }
 
-// out[c] = sum_k w[k] * p[k][c], k < 4, over n channels; with dw, also dout.
+// out[c] = sum_k w[k] * p[k][c], k < 4, over n channels (blend4x2: also the guide
+// derivative dout from the weights' slopes dw).
 template <typename T>
 void blend4(const T* const* p, const T* w, int64_t n, T* __restrict__ out) {
   const T *p0 = p[0], *p1 = p[1], *p2 = p[2], *p3 = p[3];
   const T w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];
   for (int64_t c = 0; c < n; ++c) out[c] = madd(w3, p3[c], madd(w2, p2[c], madd(w1, p1[c], w0 * p0[c])));
+}
+// The derivative in the guide of the four taps p = {(z0, x0), (z0, x1), (z1, x0), (z1, x1)}:
+// each spatial tap's two depth terms first, so that where both depth taps read one bin
+// (hdrnet's clamp) they cancel exactly and the derivative is an exact zero, as
+// docs/semantics.md says (summed in tap order, they left a rounding residue). Separate
+// products, not fused: a fused d2 * e + round(d0 * a) would keep the rounding of d0 * a.
+template <typename T>
+inline T depth_slope(T d0, T a, T d1, T b, T d2, T e, T d3, T f) {
+  return (d0 * a + d2 * e) + (d1 * b + d3 * f);
+}
+template <typename T>
+void dblend4(const T* const* p, const T* dw, int64_t n, T* __restrict__ dout) {
+  const T *p0 = p[0], *p1 = p[1], *p2 = p[2], *p3 = p[3];
+  const T d0 = dw[0], d1 = dw[1], d2 = dw[2], d3 = dw[3];
+  for (int64_t c = 0; c < n; ++c) dout[c] = depth_slope(d0, p0[c], d1, p1[c], d2, p2[c], d3, p3[c]);
 }
 template <typename T>
 void blend4x2(const T* const* p, const T* w, const T* dw, int64_t n, T* __restrict__ out, T* __restrict__ dout) {
@@ -47,7 +67,7 @@ void blend4x2(const T* const* p, const T* w, const T* dw, int64_t n, T* __restri
   for (int64_t c = 0; c < n; ++c) {
     const T a = p0[c], b = p1[c], e = p2[c], f = p3[c];
     out[c] = madd(w3, f, madd(w2, e, madd(w1, b, w0 * a)));
-    dout[c] = madd(d3, f, madd(d2, e, madd(d1, b, d0 * a)));
+    dout[c] = depth_slope(d0, a, d1, b, d2, e, d3, f);
   }
 }
 // out[c] = wa * a[c] + wb * b[c].
@@ -90,6 +110,10 @@ inline void row_set(T* __restrict__ o, const T* __restrict__ a) {
 template <typename T>
 inline void row_zero(T* __restrict__ o) {
   for (int64_t j = 0; j < kTile; ++j) o[j] = T(0);
+}
+template <typename T>
+inline void row_mul(T* __restrict__ o, const T* __restrict__ a, const T* __restrict__ b) {
+  for (int64_t j = 0; j < kTile; ++j) o[j] = a[j] * b[j];
 }
 template <typename T>
 inline void row_fma(T* __restrict__ o, const T* __restrict__ a, const T* __restrict__ b) {
@@ -239,8 +263,10 @@ void slice_segment(const SliceShape& s, const T* grid_cl_b, const Taps<T>& ty, c
     const T dw[4] = {tz.dw0 * t.w0, tz.dw0 * t.w1, tz.dw1 * t.w0, tz.dw1 * t.w1};
     if (coef && dcoef)
       blend4x2(p, w, dw, Cg, pix + j * Cg, dpix + j * Cg);
+    else if (coef)
+      blend4(p, w, Cg, pix + j * Cg);
     else
-      blend4(p, coef ? w : dw, Cg, (coef ? pix : dpix) + j * Cg);
+      dblend4(p, dw, Cg, dpix + j * Cg);
   }
   for (int64_t j = n; j < kTile; ++j)  // padding pixels of a short last segment
     for (int64_t c = 0; c < Cg; ++c) pix[j * Cg + c] = dpix[j * Cg + c] = T(0);
@@ -312,18 +338,20 @@ void backward_pixels_kernel(const SliceShape& s, const T* grid_cl, const T* guid
       store_rows(gin, s.Cin, HW, p0, n, grad_input + b * s.Cin * HW);
     }
     if (grad_guide) {
+      // A sum of one term per coefficient, (its derivative x its output gradient) x its
+      // input, as the other backends form it: an infinite output gradient then meets
+      // each term's sign, not one partial sum's (docs/semantics.md, non-finite values).
       std::fill(gguide, gguide + kTile, T(0));
       const T* da = dcoef;
       const T* go = gout;
       for (int64_t g = 0; g < s.groups; ++g) {
         const T* v = in + g * s.kin * kTile;
         for (int64_t k = 0; k < s.kout; ++k, da += s.K * kTile, go += kTile) {
-          if (s.has_offset)
-            row_set(d, da + s.kin * kTile);
-          else
-            row_zero(d);
-          for (int64_t i = 0; i < s.kin; ++i) row_fma(d, da + i * kTile, v + i * kTile);
-          row_fma(gguide, d, go);
+          for (int64_t i = 0; i < s.kin; ++i) {
+            row_mul(d, da + i * kTile, go);
+            row_fma(gguide, d, v + i * kTile);
+          }
+          if (s.has_offset) row_fma(gguide, da + s.kin * kTile, go);
         }
       }
       std::copy(gguide, gguide + n, grad_guide + b * HW + p0);
@@ -377,8 +405,9 @@ void backward_grid_kernel(const SliceShape& s, const T* guide, const T* input,
             }
           pixels_from_rows(drows.data(), s.Cg, dpix.data());
           for (int64_t j = 0; j < n; ++j) {
+            // Every tap adds, also with weight zero (llt's bin 0 outside the bins): 0 * Inf
+            // and 0 * NaN are NaN there, as in the forward's reads (docs/semantics.md).
             const Taps<T> tz = depth_taps<T>(guide[b * HW + p0 + j], s.GD, s.llt);
-            if (tz.w0 == T(0) && tz.w1 == T(0)) continue;  // no tap inside the grid
             const T* dcoef = dpix.data() + j * s.Cg;
             const Taps<T>& t = tx[x0 + j];
             axpy(s.Cg, tz.w0 * t.w0, dcoef, row.data() + (tz.i0 * s.GW + t.i0) * s.Cg);
@@ -388,12 +417,10 @@ void backward_grid_kernel(const SliceShape& s, const T* guide, const T* input,
           }
         }
         const Taps<T>& t = ty[y];
-        if (t.i1 == t.i0) {  // clamped at the top or bottom: both taps on this band's row
-          axpy(row_size, t.w0 + t.w1, row.data(), part);
-        } else {
-          axpy(row_size, t.w0, row.data(), part);
-          axpy(row_size, t.w1, row.data(), part + row_size);
-        }
+        axpy(row_size, t.w0, row.data(), part);
+        // Clamped at the top or bottom, both taps are this band's row: each adds on its
+        // own (a zero weight times an infinite sum is NaN, as in the reference).
+        axpy(row_size, t.w1, row.data(), t.i1 == t.i0 ? part : part + row_size);
       }
     }
   });
