@@ -1,6 +1,8 @@
 """Feature correspondences as UR&R forms them: mutual 2-nearest-neighbour search on
 L2-normalised features, ratio-test weights, the best matches of each direction."""
 
+import functools
+
 import torch
 import torch.nn.functional as F
 
@@ -20,6 +22,11 @@ TILE = 64
 INVALID_BIAS = -4.0
 
 
+def per_view_layout(device):
+    """Whether searches on `device` take the per-view layout (CHUNK's comment): the CPU's."""
+    return torch.device(device).type == "cpu"
+
+
 def _tile(s, dim, tile):
     """Positions along dim of the TILE values in tile number `tile`, and those values; the
     short last tile repeats its last value."""
@@ -29,13 +36,26 @@ def _tile(s, dim, tile):
     return pos, s.gather(dim, pos)
 
 
+def _from_tiles(tile_max, tile_values, dim):
+    """The largest and second largest along dim, from the maxima of the TILE-long tiles
+    (tile_max) and tile_values(tiles) -> (positions, values) of the tiles numbered `tiles`
+    (size 1 along dim): the maxima give the tile of the largest value; the runner-up lies in
+    that tile (its values without the largest) or is another tile's maximum. Of equal
+    values the lower position comes first (as torch.argmax picks). Returns the two
+    positions and, for checks, each tile's values (the winner's, the runner-up's)."""
+    win = tile_max.argmax(dim, keepdim=True)  # the first tile holding the largest value
+    pos, vals = tile_values(win)
+    first = pos.gather(dim, vals.argmax(dim, keepdim=True))
+    rest = vals.masked_fill(pos == first, float("-inf"))
+    runner_up = tile_max.scatter(dim, win, rest.amax(dim, keepdim=True)).argmax(dim, keepdim=True)
+    pos2, vals2 = tile_values(runner_up)
+    second = pos2.gather(dim, vals2.masked_fill(pos2 == first, float("-inf")).argmax(dim, keepdim=True))
+    return first, second, (win, vals), (runner_up, vals2)
+
+
 def top2(s, dim=-1):
     """Positions of the largest and the second largest of s along dim, in a new last
-    dimension of 2 (dim itself removed); of equal values the lower position comes first
-    (as torch.argmax picks).
-
-    The maxima of the tiles give the tile of the largest value; the runner-up lies in
-    that tile (its values without the largest) or is another tile's maximum."""
+    dimension of 2 (dim itself removed); of equal values the lower position comes first."""
     dim = dim % s.dim()
     M = s.shape[dim]
     if M < 2:
@@ -44,13 +64,7 @@ def top2(s, dim=-1):
     tile_max = s.narrow(dim, 0, n * TILE).unflatten(dim, (n, TILE)).amax(dim + 1)
     if n * TILE < M:  # the last, shorter tile
         tile_max = torch.cat([tile_max, s.narrow(dim, n * TILE, M - n * TILE).amax(dim, keepdim=True)], dim)
-    win = tile_max.argmax(dim, keepdim=True)  # the first tile holding the largest value
-    pos, vals = _tile(s, dim, win)
-    first = pos.gather(dim, vals.argmax(dim, keepdim=True))
-    rest = vals.masked_fill(pos == first, float("-inf"))
-    runner_up = tile_max.scatter(dim, win, rest.amax(dim, keepdim=True)).argmax(dim, keepdim=True)
-    pos, vals = _tile(s, dim, runner_up)
-    second = pos.gather(dim, vals.masked_fill(pos == first, float("-inf")).argmax(dim, keepdim=True))
+    first, second, _, _ = _from_tiles(tile_max, lambda tiles: _tile(s, dim, tiles), dim)
     return torch.cat([first, second], dim).movedim(dim, -1)
 
 
@@ -119,27 +133,43 @@ def _row_tiles(rows, col_tiles, tiles):
 
 def _top2_of_rows(rows, cols_t, tile_max):
     """top2 along dim 1 of rows @ cols_t from its tile maxima (n, tiles), the two tiles it
-    needs recomputed (_row_tiles); rows whose recomputed maximum is not their tile maximum
-    bit for bit are searched over every column instead."""
+    needs recomputed (_row_tiles). A row whose recomputed winner or runner-up tile has a
+    maximum other than its recorded one, bit for bit, is searched over every column
+    instead: the recorded maxima chose the tiles, so both must be what the recomputed
+    values say (a GEMM that rounds a block and a tile differently fails this check)."""
     M = cols_t.shape[1]
     offsets = torch.arange(TILE)
     # The columns tile by tile (T, C, TILE), the short last one repeating its last column.
     col_tiles = cols_t[:, (torch.arange(tile_max.shape[1] * TILE)).clamp_max(M - 1)]
     col_tiles = col_tiles.unflatten(1, (-1, TILE)).transpose(0, 1).contiguous()
-    win = tile_max.argmax(1, keepdim=True)
-    vals = _row_tiles(rows, col_tiles, win[:, 0])
-    pos = (win * TILE + offsets).clamp_max(M - 1)
-    first = pos.gather(1, vals.argmax(1, keepdim=True))
-    rest = vals.masked_fill(pos == first, float("-inf"))
-    runner_up = tile_max.scatter(1, win, rest.amax(1, keepdim=True)).argmax(1, keepdim=True)
-    vals2 = _row_tiles(rows, col_tiles, runner_up[:, 0])
-    pos2 = (runner_up * TILE + offsets).clamp_max(M - 1)
-    second = pos2.gather(1, vals2.masked_fill(pos2 == first, float("-inf")).argmax(1, keepdim=True))
+
+    def tile_values(tiles):
+        return (tiles * TILE + offsets).clamp_max(M - 1), _row_tiles(rows, col_tiles, tiles[:, 0])
+
+    first, second, (win, vals), (runner_up, vals2) = _from_tiles(tile_max, tile_values, 1)
     idx = torch.cat([first, second], 1)
-    odd = (vals.amax(1) != tile_max.gather(1, win)[:, 0]).nonzero()[:, 0]
+    odd = ((vals.amax(1) != tile_max.gather(1, win)[:, 0])
+           | (vals2.amax(1) != tile_max.gather(1, runner_up)[:, 0])).nonzero()[:, 0]
     if len(odd):
         idx[odd] = top2(torch.mm(rows[odd], cols_t), dim=1)
     return idx
+
+
+@functools.lru_cache(maxsize=None)
+def one_gemm_is_exact(dtype=torch.float32):
+    """Whether this process's CPU GEMM gives search_both_per_view what it relies on, probed
+    once: b @ a.T, transposed, equal to a @ b.T bit for bit, at a block's shape and at the
+    tile recomputations' (8-row GEMMs of one TILE of columns). MKL does (tested here); a
+    BLAS that does not gets two plain searches instead (correspondences)."""
+    g = torch.Generator().manual_seed(0)
+    a = F.normalize(torch.randn(3 * TILE + 5, 32, generator=g, dtype=dtype), dim=1)
+    b = F.normalize(torch.randn(200, 32, generator=g, dtype=dtype), dim=1)
+    block = torch.mm(b, a.t().contiguous())  # (b, a): search_both_per_view's layout
+    if not torch.equal(block.t(), torch.mm(a, b.t().contiguous())):
+        return False
+    rows = b[:8]
+    return all(torch.equal(torch.mm(rows, a[t * TILE:(t + 1) * TILE].t().contiguous()),
+                           block[:8, t * TILE:(t + 1) * TILE]) for t in range(3))
 
 
 def search_both_per_view(a, b, valid_a=None, valid_b=None, chunk=None):
@@ -147,8 +177,13 @@ def search_both_per_view(a, b, valid_a=None, valid_b=None, chunk=None):
     from one GEMM per block (b's features x a block of a's, `chunk` of them rounded to
     whole tiles): the block's top-2 along its columns gives a's matches; the maxima of its
     rows' TILE-column runs, kept across the blocks, give b's, with the two tiles each b
-    feature needs computed again (_top2_of_rows). The matches are the two searches'
-    wherever the GEMM gives a.b and b.a the same bits (tests compare them)."""
+    feature needs computed again (_top2_of_rows).
+
+    Exact, that is the two searches' matches, where the GEMM gives a.b and b.a, and a tile
+    of a block computed alone, the same bits: then b's similarities here are those a
+    search from b computes, and its tile maxima pick the tiles that search would.
+    correspondences takes this path only where one_gemm_is_exact's probe says so;
+    _top2_of_rows also checks, row by row, the two tiles it relies on."""
     B, N = a.shape[:2]
     idx_ab = torch.zeros(B, N, 2, dtype=torch.long)
     idx_ba = torch.zeros(B, b.shape[1], 2, dtype=torch.long)
@@ -178,7 +213,7 @@ def search_both_per_view(a, b, valid_a=None, valid_b=None, chunk=None):
     return idx_ab, idx_ba
 
 
-def knn2(query, ref, valid_ref=None, valid_query=None, chunk=None):
+def knn2(query, ref, valid_query=None, valid_ref=None, chunk=None):
     """For each query feature (B, N, C) its two most similar reference features (B, M, C)
     by cosine similarity (inputs L2-normalised). Exact (of equal similarities the lower
     reference index first), in blocks of `chunk` queries (default: see CHUNK) so that
@@ -189,7 +224,7 @@ def knn2(query, ref, valid_ref=None, valid_query=None, chunk=None):
     B, M = ref.shape[:2]
     with torch.no_grad():
         q, r = query.detach(), ref.detach()
-        if query.device.type == "cpu":  # the layouts of CHUNK's comment
+        if per_view_layout(query.device):  # the layouts of CHUNK's comment
             idx = search_per_view(q, r, valid_query, valid_ref, chunk)
         else:
             idx = search_batched(q, r, valid_ref, chunk or CHUNK)
@@ -221,12 +256,12 @@ def correspondences(feat0, feat1, valid0, valid1, top=200):
     f0 = F.normalize(feat0.reshape(B, C, -1).transpose(1, 2), dim=-1)
     f1 = F.normalize(feat1.reshape(B, C, -1).transpose(1, 2), dim=-1)
     v0, v1 = valid0.reshape(B, -1), valid1.reshape(B, -1)
-    if feat0.device.type == "cpu":  # both directions from one GEMM per block
+    if per_view_layout(feat0.device) and one_gemm_is_exact(f0.dtype):  # both directions from one GEMM a block
         with torch.no_grad():
             idx01, idx10 = search_both_per_view(f0.detach(), f1.detach(), v0, v1)
         matches = ((chosen_similarities(f0, f1, idx01), idx01), (chosen_similarities(f1, f0, idx10), idx10))
     else:
-        matches = (knn2(f0, f1, v1, v0), knn2(f1, f0, v0, v1))
+        matches = (knn2(f0, f1, v0, v1), knn2(f1, f0, v1, v0))
     out = []
     for (sim, idx), (va, vb) in zip(matches, ((v0, v1), (v1, v0))):
         w = ratio_weight(sim) * va * vb.gather(1, idx[..., 0])

@@ -19,8 +19,30 @@ from gave.metrics import (chamfer, correspondence_accuracy, feature_match_recall
 
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SHARED_7SCENES = os.path.join(HERE, "..", "..", "shared", "data", "7scenes-redkitchen")
-COMMITTED_GAVE = os.path.join(HERE, "..", "results", "comparison-gpu-128px", "gave_7scenes_seed0_fp16.pt")
+# The committed 128x128 GAVE's features of held-out 7-Scenes pairs 0 and 20 at 40x40, as
+# float16 (real_features(SEVEN_SCENES, COMMITTED_GAVE_128, 40, (0, 20))): so that CI,
+# without the shared frames, checks the exact searches on real feature distributions.
+FEATURES_FIXTURE = os.path.join(HERE, "fixtures", "gave_features_7scenes_40px.pt")
+
+
+def real_features(root, checkpoint, size, pairs):
+    """[f0, f1] (P, N, 32) L2-normalised features and [v0, v1] (P, N) depth masks of the
+    held-out pairs `pairs` of the 7-Scenes frames at `size`."""
+    data = build_dataset(DataConfig(dataset="3dmatch", root=root, frames="0.7:1", size=size))
+    items = [data[i] for i in pairs]
+    model = load_model(checkpoint).eval()
+    with torch.no_grad():
+        feats = [F.normalize(model.features(torch.stack([it[f"rgb{k}"] for it in items]),
+                                            torch.stack([it[f"depth{k}"] for it in items])).flatten(2)
+                             .transpose(1, 2), dim=-1) for k in (0, 1)]
+    return feats, [torch.stack([(it[f"depth{k}"] > 0).flatten() for it in items]) for k in (0, 1)]
+
+
+def _features(source, seven_scenes_path=None, checkpoint=None):
+    if source == "fixture":
+        saved = torch.load(FEATURES_FIXTURE, weights_only=True)
+        return [F.normalize(f.float(), dim=-1) for f in saved["features"]], list(saved["valid"])
+    return real_features(seven_scenes_path, checkpoint, 128, (0, 20, 40))
 
 
 def random_pose(B, generator, angle=0.5, shift=0.5):
@@ -69,7 +91,7 @@ def test_knn2_returns_the_chosen_similarities_and_leaves_invalid_queries_unsearc
     q = F.normalize(torch.randn(2, 300, 8, generator=g), dim=-1)
     r = F.normalize(torch.randn(2, 200, 8, generator=g), dim=-1)
     valid_q, valid_r = torch.rand(2, 300, generator=g) > 0.2, torch.rand(2, 200, generator=g) > 0.3
-    sim, idx = knn2(q, r, valid_r, valid_q)
+    sim, idx = knn2(q, r, valid_q, valid_r)
     expected, full = brute_force_knn2(q, r, valid_r)
     assert torch.equal(idx[valid_q], expected[valid_q])
     assert (idx[~valid_q] == 0).all()
@@ -151,6 +173,42 @@ def test_rows_whose_tile_maximum_disagrees_are_searched_over_every_column():
     assert torch.equal(_top2_of_rows(rows, cols_t, tile_max), expected)
 
 
+def test_a_row_whose_runner_up_tile_maximum_disagrees_is_searched_over_every_column():
+    """The runner-up tile is checked as the winner's is: a recorded maximum above what the
+    tile holds (between the row's best and second best) would pick that tile for the second
+    neighbour; the check sends the row to the full search instead."""
+    g = torch.Generator().manual_seed(4)
+    rows, cols_t = F.normalize(torch.randn(40, 8, generator=g), dim=-1), F.normalize(torch.randn(8, 320, generator=g), dim=0)
+    s = rows @ cols_t
+    tiles = -(-320 // TILE)
+    tile_max = torch.stack([s[:, t * TILE:(t + 1) * TILE].amax(1) for t in range(tiles)], 1)
+    expected = s.sort(dim=1, descending=True, stable=True).indices[:, :2]
+    row = 11
+    best, second = s[row, expected[row, 0]], s[row, expected[row, 1]]
+    other = next(t for t in range(tiles) if t not in (int(expected[row, 0]) // TILE, int(expected[row, 1]) // TILE))
+    tile_max[row, other] = (best + second) / 2  # above its true maximum, below the best
+    assert torch.equal(_top2_of_rows(rows, cols_t, tile_max), expected)
+
+
+def test_the_one_gemm_search_is_taken_only_where_the_probe_allows_and_both_paths_agree(monkeypatch):
+    import gave.correspondence as corr
+
+    assert isinstance(corr.one_gemm_is_exact(), bool)
+    g = torch.Generator().manual_seed(6)
+    f0, f1 = torch.randn(2, 16, 12, 13, generator=g), torch.randn(2, 16, 12, 13, generator=g)
+    v0, v1 = torch.rand(2, 12, 13, generator=g) > 0.2, torch.rand(2, 12, 13, generator=g) > 0.2
+    taken = []
+    monkeypatch.setattr(corr, "search_both_per_view", lambda *a: taken.append(1) or search_both_per_view(*a))
+    monkeypatch.setattr(corr, "one_gemm_is_exact", lambda dtype=None: True)
+    one = correspondences(f0, f1, v0, v1, top=20)
+    assert taken == [1]
+    monkeypatch.setattr(corr, "one_gemm_is_exact", lambda dtype=None: False)
+    two = correspondences(f0, f1, v0, v1, top=20)
+    assert taken == [1]  # not taken again: two plain searches
+    for a, b in zip(one, two):
+        assert torch.equal(a, b)
+
+
 @pytest.mark.parametrize("shape", [(5, 300), (300, 5), (2, 129, 3), (2, 1000)])
 def test_top2_along_any_dimension_matches_a_stable_sort(shape):
     g = torch.Generator().manual_seed(len(shape))
@@ -167,48 +225,53 @@ def test_top2_needs_two_values():
         top2(torch.zeros(3, 1))
 
 
-@pytest.mark.skipif(not os.path.isdir(SHARED_7SCENES), reason=f"no 7-Scenes frames at {SHARED_7SCENES}")
-def test_knn2_gives_a_full_top_k_s_matches_and_weights_on_real_features():
-    """The committed GAVE's features of a real held-out pair (128x128: 16k x 16k
-    similarities) against a top-k over every similarity, as knn2 took them before its
-    top-2 pass: the same matches, except where similarities are exactly equal (a top-k
-    orders those as it happens to; knn2 puts the lower index first), and the same
-    similarities and correspondence weights everywhere."""
-    item = build_dataset(DataConfig(dataset="3dmatch", root=SHARED_7SCENES, frames="0.7:1"))[0]
-    model = load_model(COMMITTED_GAVE).eval()
-    with torch.no_grad():
-        feats = [F.normalize(model.features(item[f"rgb{k}"][None], item[f"depth{k}"][None]).flatten(2)
-                             .transpose(1, 2), dim=-1) for k in (0, 1)]
-    valid = [(item[f"depth{k}"] > 0).flatten()[None] for k in (0, 1)]
+@pytest.fixture(params=["fixture", "shared frames at 128x128"])
+def gave_features(request, committed_gave):
+    """Real features: the committed 40x40 fixture (everywhere) and three pairs at 128x128
+    (16k x 16k similarities each) where the shared frames are beside the clone."""
+    if request.param == "fixture":
+        return _features("fixture")
+    return _features("shared", request.getfixturevalue("seven_scenes"), committed_gave)
+
+
+def test_knn2_gives_a_full_top_k_s_matches_and_weights_on_real_features(gave_features):
+    """The committed GAVE's features of real held-out pairs against a top-k over every
+    similarity, as knn2 took them before its top-2 pass: the same matches, except where
+    similarities are exactly equal (a top-k orders those as it happens to; knn2 puts the
+    lower index first), and the same similarities and correspondence weights everywhere."""
+    feats, valid = gave_features
     for q, r, v in ((feats[0], feats[1], valid[1]), (feats[1], feats[0], valid[0])):
-        sim, idx = knn2(q, r, v)
+        sim, idx = knn2(q, r, valid_ref=v)
         bias = (~v[:, None]).float() * -4.0
         full = torch.cat([torch.baddbmm(bias, q[:, i:i + 4096], r.transpose(1, 2)) for i in range(0, q.shape[1], 4096)], 1)
         old = full.topk(3, dim=-1)
         assert torch.equal(full.gather(-1, idx), old.values[..., :2])
         differ = (idx != old.indices[..., :2]).any(-1)
         tied = (old.values[..., 0] == old.values[..., 1]) | (old.values[..., 1] == old.values[..., 2])
-        assert not (differ & ~tied).any() and differ.sum() <= 10
-        old_sim = (q[:, :, None] * r.gather(1, old.indices[..., :2].reshape(1, -1, 1).expand(-1, -1, 32))
-                   .reshape(1, -1, 2, 32)).sum(-1)
-        torch.testing.assert_close(ratio_weight(sim), ratio_weight(old_sim), rtol=0, atol=1e-6)
+        assert not (differ & ~tied).any() and differ.sum() <= 30
+        old_sim = (q[:, :, None] * r.gather(1, old.indices[..., :2].reshape(*idx.shape[:2], 2, 1).flatten(1, 2)
+                                            .expand(-1, -1, 32)).reshape(*idx.shape[:2], 2, 32)).sum(-1)
+        # (at tied matches the two similarities, summed element by element, may differ)
+        torch.testing.assert_close(ratio_weight(sim)[~differ], ratio_weight(old_sim)[~differ], rtol=0, atol=1e-6)
+        torch.testing.assert_close(ratio_weight(sim), ratio_weight(old_sim), rtol=0, atol=1e-4)
 
 
-@pytest.mark.skipif(not os.path.isdir(SHARED_7SCENES), reason=f"no 7-Scenes frames at {SHARED_7SCENES}")
-def test_both_directions_from_one_gemm_are_the_single_searches_on_real_features():
-    """The committed GAVE's features of three real held-out pairs (16k x 16k similarities
-    each): every valid pixel's two matches, both ways, are those of two searches."""
-    data = build_dataset(DataConfig(dataset="3dmatch", root=SHARED_7SCENES, frames="0.7:1"))
-    items = [data[i] for i in (0, 20, 40)]
-    model = load_model(COMMITTED_GAVE).eval()
-    with torch.no_grad():
-        feats = [F.normalize(model.features(torch.stack([it[f"rgb{k}"] for it in items]),
-                                            torch.stack([it[f"depth{k}"] for it in items])).flatten(2)
-                             .transpose(1, 2), dim=-1) for k in (0, 1)]
-    valid = [torch.stack([(it[f"depth{k}"] > 0).flatten() for it in items]) for k in (0, 1)]
-    ab, ba = search_both_per_view(feats[0], feats[1], valid[0], valid[1])
+@pytest.mark.parametrize("chunk", [None, 128])
+def test_both_directions_from_one_gemm_are_the_single_searches_on_real_features(gave_features, chunk):
+    """Every valid pixel's two matches, both ways, are those of two searches (chunk 128:
+    many blocks a view, the tile maxima carried across them)."""
+    feats, valid = gave_features
+    ab, ba = search_both_per_view(feats[0], feats[1], valid[0], valid[1], chunk=chunk)
     assert torch.equal(ab, search_per_view(feats[0], feats[1], valid[0], valid[1]))
     assert torch.equal(ba, search_per_view(feats[1], feats[0], valid[1], valid[0]))
+
+
+def test_the_feature_fixture_is_what_the_committed_gave_computes(seven_scenes, committed_gave):
+    feats, valid = real_features(seven_scenes, committed_gave, 40, (0, 20))
+    saved = torch.load(FEATURES_FIXTURE, weights_only=True)
+    for a, b in zip(feats, saved["features"]):
+        torch.testing.assert_close(a.half(), b, rtol=0, atol=2e-3)
+    assert all(torch.equal(a, b) for a, b in zip(valid, saved["valid"]))
 
 
 def test_ratio_weight_is_one_minus_squared_distance_ratio():
