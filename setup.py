@@ -28,7 +28,7 @@ def load_build_config():
 
 
 def extensions(cfg):
-    if os.environ.get(cfg.ENV_SKIP_EXTENSION) == "1":
+    if cfg.switch(cfg.ENV_SKIP_EXTENSION):
         print("bilateral_slice: skipping the compiled extension", file=sys.stderr)
         return [], {}
     try:
@@ -42,9 +42,9 @@ def extensions(cfg):
             file=sys.stderr,
         )
         return [], {}
-    force = os.environ.get(cfg.ENV_FORCE_CUDA)
+    force = cfg.switch(cfg.ENV_FORCE_CUDA)
     cuda_possible = cpp_extension.CUDA_HOME is not None and torch.version.cuda is not None
-    with_cuda = cuda_possible if force is None else force == "1"
+    with_cuda = cuda_possible if force is None else force
     if with_cuda and not cuda_possible:
         raise RuntimeError(
             f"{cfg.ENV_FORCE_CUDA}=1 but CUDA cannot be built here: CUDA_HOME="
@@ -66,5 +66,8 @@ def extensions(cfg):
     return [ext], {"build_ext": cpp_extension.BuildExtension.with_options(use_ninja=True)}
 
 
-ext_modules, cmdclass = extensions(load_build_config())
+try:
+    ext_modules, cmdclass = extensions(load_build_config())
+except ValueError as e:  # a build switch's value: one line, no traceback
+    sys.exit(f"bilateral_slice: {e}")
 setup(ext_modules=ext_modules, cmdclass=cmdclass)

@@ -16,13 +16,28 @@ import json
 import os
 import sys
 
+import importlib.util
+
 from gave.config import whole_number
+from gave.models import MODELS
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
+
+
+
+def _clone_paths():
+    """This clone's gave/clone.py, read by path: another checkout's gave, older than that
+    module, may come first on the path (bench evaluate and train run one that way)."""
+    spec = importlib.util.spec_from_file_location("_bench_clone_paths", os.path.join(HERE, "..", "gave", "clone.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 # bench evaluate's defaults: the committed 128x128 GAVE and the shared 7-Scenes frames beside a clone.
-COMMITTED_GAVE = os.path.join(HERE, "..", "results", "comparison-gpu-128px", "gave_7scenes_seed0_fp16.pt")
-SEVEN_SCENES = os.path.join(HERE, "..", "..", "shared", "data", "7scenes-redkitchen")
+_paths = _clone_paths()
+COMMITTED_GAVE, SEVEN_SCENES = _paths.COMMITTED_GAVE_128, _paths.SEVEN_SCENES
 
 
 def _sizes(text):
@@ -117,7 +132,7 @@ def _parser():
     tr.add_argument("--frames", type=_frames, default="0:0.7", help="the training part of the sequence")
     tr.add_argument("--size", type=whole_number(16), default=128)
     tr.add_argument("--batch-size", type=whole_number(1), default=8)
-    tr.add_argument("--model", default="gave", choices=("gave", "urr-rgb", "urr-rgbd"))
+    tr.add_argument("--model", default="gave", choices=MODELS)
     tr.add_argument("--workers", type=whole_number(0), default=4, help="data-loading processes of the real loader")
     tr.add_argument("--precisions", default=None,
                     help="float32,bfloat16 (default: both on CUDA, float32 on the CPU)")
@@ -217,7 +232,6 @@ def run_train(args):
     markdown = "\n".join(text)
     print(markdown)
     _write(out, stem, markdown, result)
-    system.write_text(out, info)
     if args.profile:
         prof = train.profile(config, device, progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True))
         markdown = "\n".join([title + ": profile", "", system.markdown_header(info), "",
@@ -264,7 +278,6 @@ def run_evaluate(args):
     print(markdown)
     out = args.out or os.path.join(RESULTS, system.machine_slug(info))
     _write(out, f"evaluate_{device.type}", markdown, result)
-    system.write_text(out, info)
 
 
 def run_sweep(args):
@@ -319,12 +332,17 @@ def _render_sweep(result, out, stem):
 
 
 def _write(out, stem, markdown, result):
+    """stem.md and stem.json in `out`, and the table's line in its system.txt."""
+    from . import system
+
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, stem)
     with open(path + ".md", "w", encoding="utf-8") as f:
         f.write(markdown)
     with open(path + ".json", "w", encoding="utf-8") as f:
         json.dump(result, f, indent=2)
+    if "system" in result:
+        system.write_text(out, result["system"], stem)
     print(f"[bench] wrote {path}.md and {path}.json", file=sys.stderr)
 
 
@@ -396,7 +414,6 @@ def run_op(args):
     print(markdown)
     out = args.out or os.path.join(RESULTS, system.machine_slug(info))
     _write(out, f"op_{device.type}", markdown, result)
-    system.write_text(out, info)
 
 
 def main():

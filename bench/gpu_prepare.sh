@@ -73,7 +73,9 @@ rm -rf "$carry"
 mv "$tmp" "$carry"
 trap - EXIT
 size=$(du -sm "$carry" | cut -f1)
-tree=$(git ls-files -z --cached --others --exclude-standard | du -cm --files0-from=- 2>/dev/null | tail -1 | cut -f1)
+# What travels: tracked files that exist (a deleted one does not) and untracked, unignored ones.
+tree=$(git ls-files -z --cached --others --exclude-standard |
+  while IFS= read -r -d '' f; do [ -e "$f" ] && printf '%s\0' "$f"; done | du -cm --files0-from=- | tail -1 | cut -f1)
 echo "gpu_prepare: $carry holds ${size} MiB; with the tree (${tree} MiB) $((size + tree)) MiB of the 64 MiB a call may carry"
 cat "$carry/manifest.sh"
 [ $((size + tree)) -lt 64 ] || { echo "gpu_prepare: too large to carry" >&2; exit 1; }

@@ -4,6 +4,7 @@ import os
 import platform
 import re
 import subprocess
+import time
 
 import torch
 
@@ -78,8 +79,27 @@ def markdown_header(info):
             f"warp {info['warp']}, Python {info['python']}.")
 
 
-def write_text(out, info):
-    """system.txt in a results folder: what the run's numbers were measured on."""
+TABLES = "tables and the commit each was measured at:"
+
+
+def write_text(out, info, table):
+    """system.txt in a results folder: what the run's numbers were measured on, and, table
+    by table (the `table` just written, and those written before it there), the commit
+    measured. Written whole, then renamed."""
     os.makedirs(out, exist_ok=True)
-    with open(os.path.join(out, "system.txt"), "w", encoding="utf-8") as f:
-        f.writelines(f"{k}: {v}\n" for k, v in info.items())
+    path = os.path.join(out, "system.txt")
+    tables = {}
+    if os.path.exists(path):
+        with open(path, encoding="utf-8") as f:
+            lines = f.read().splitlines()
+        if TABLES in lines:
+            for line in lines[lines.index(TABLES) + 1:]:
+                name, _, measured = line.partition(": ")
+                if name and measured:
+                    tables[name] = measured
+    tables[table] = f"{info.get('commit') or 'unknown commit'} ({info.get('device')}, {time.strftime('%Y-%m-%d')})"
+    text = [f"{k}: {v}" for k, v in info.items() if k != "commit"] + ["", TABLES]
+    text += [f"{name}: {measured}" for name, measured in sorted(tables.items())]
+    with open(path + ".tmp", "w", encoding="utf-8") as f:
+        f.write("\n".join(text) + "\n")
+    os.replace(path + ".tmp", path)

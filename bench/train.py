@@ -107,9 +107,11 @@ def _fresh(config, device, amp):
     import gave.train
     from gave.checkpoint import build_model
 
+    import dataclasses
+
     torch.manual_seed(config.seed)
-    model = build_model(config).to(device)
-    model.amp = amp
+    model = build_model(dataclasses.replace(config, amp=amp)).to(device)
+    model.amp = amp  # (checkouts before Registration(amp=...) took it after construction)
     model.train()
     make = getattr(gave.train, "make_optimiser", None)  # checkouts before it built Adam so
     if make is None:

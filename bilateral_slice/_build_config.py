@@ -47,9 +47,21 @@ ENV_CUDA_ARCHS = "BILATERAL_SLICE_CUDA_ARCHS"  # e.g. "90" or "80;90": overrides
 ENV_NATIVE_ARCH = "BILATERAL_SLICE_NATIVE_ARCH"  # "1": -march=native (not portable)
 
 
+def switch(name):
+    """An on/off build switch: None when unset (or empty), else True for "1" and False for
+    "0"; any other value is an error naming the variable (a typo must not build the other
+    way silently)."""
+    value = os.environ.get(name, "")
+    if value == "":
+        return None
+    if value not in ("0", "1"):
+        raise ValueError(f"{name}={value!r}: expected 1 (on) or 0 (off), or unset")
+    return value == "1"
+
+
 def cxx_flags():
     """C++ flags: the portable ones, plus -march=native where the switch asks for it."""
-    return CXX_FLAGS + (NATIVE_ARCH_FLAGS if os.environ.get(ENV_NATIVE_ARCH) == "1" else [])
+    return CXX_FLAGS + (NATIVE_ARCH_FLAGS if switch(ENV_NATIVE_ARCH) else [])
 
 
 def cuda_archs():

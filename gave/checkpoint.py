@@ -1,4 +1,5 @@
-"""Checkpoints, the one home of their formats, and the models built from them.
+"""Checkpoints, the one home of their formats (described in docs/checkpoints.md), and the
+models built from them.
 
 - gave.train's checkpoints ("gave-train-1"): a dict of the model's state dict, the
   optimiser's (absent in shared exports), the step and the TrainConfig as a dict; written
@@ -18,11 +19,13 @@ import dataclasses
 import glob
 import os
 import pickle
+import shutil
 
 import torch
 
-from .config import TrainConfig, train_config_from_dict
+from .config import ConfigError, TrainConfig, check_device, train_config_from_dict
 from .encoder import GAVEEncoder
+from .errors import UserError, first_line
 from .models import build_encoder
 from .pipeline import Registration
 
@@ -34,34 +37,48 @@ RELEASED_UNUSED = ("layer3.", "layer4.", "dlayer3.", "dlayer4.", "se1.", "se2.",
                    "outconv2.", "doutconv.", "dencoder.", "depthencoder.")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A file that is not a checkpoint this code reads, or one that does not fit its model."""
+
+
+class NotTrainFormat(CheckpointError):
+    """A file that is not in gave.train's format at all (it may be a released one)."""
 
 
 def pick_device(name, local_rank=0):
     """torch.device for "auto" (CUDA when visible), "cpu", "cuda" (this process's GPU under
-    torchrun) or "cuda:N"."""
+    torchrun) or "cuda:N"; another name, or CUDA where none is visible, is a ConfigError."""
+    problem = check_device(name)
+    if problem:
+        raise ConfigError(f"--device: {problem}")
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda":
         name = f"cuda:{local_rank}"
     device = torch.device(name)
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError(f"device {name!r} asked for, but no CUDA device is visible")
+        raise ConfigError(f"--device {name}: no CUDA device is visible (torch {torch.__version__}, "
+                          f"CUDA {torch.version.cuda or 'not built'})")
     return device
 
 
 def build_model(config: TrainConfig):
     encoder = build_encoder(config.model, config.fusion, config.n_grid, config.n_group, config.scales,
                             config.backend)
-    return Registration(encoder)
+    return Registration(encoder, amp=config.amp)
 
 
 # --- gave.train's format
 
+class SaveError(UserError, OSError):
+    """A checkpoint could not be written (a full disk, no permission); the previous one stays."""
+
+
 def save_atomic(obj, path):
     """torch.save to a temporary file in the same folder, flushed, then renamed over
-    `path`: a crash leaves either the old checkpoint or the new one, never half of one."""
+    `path`: a crash leaves either the old checkpoint or the new one, never half of one. A
+    failed write is a SaveError naming the file and the cause (torch's own message for a
+    full disk names neither)."""
     tmp = f"{path}.tmp-{os.getpid()}"
     try:
         with open(tmp, "wb") as f:
@@ -69,6 +86,14 @@ def save_atomic(obj, path):
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except (OSError, RuntimeError) as e:
+        folder = os.path.dirname(os.path.abspath(path))
+        try:
+            free = f"{shutil.disk_usage(folder).free / 2**20:.1f} MiB free there"
+        except OSError:
+            free = "its disk could not be asked how much is free"
+        kept = "the previous file is kept" if os.path.exists(path) else "no earlier file existed"
+        raise SaveError(f"could not write {path} ({first_line(e)}; {free}); {kept}") from e
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
@@ -87,16 +112,25 @@ def training_checkpoint(model, optimiser, step, config):
 
 
 def load_checkpoint(path, map_location="cpu"):
-    """A gave.train checkpoint, read without running code from the file."""
+    """A gave.train checkpoint, read without running code from the file; what is wrong with
+    a file that is not one is a CheckpointError naming it (NotTrainFormat where the file is
+    not in this format at all)."""
+    if os.path.isfile(path) and os.path.getsize(path) == 0:
+        raise CheckpointError(f"{path} is empty (0 bytes): not a checkpoint (a copy or save that never finished?)")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except FileNotFoundError:
         raise
     except Exception as e:
-        raise CheckpointError(f"{path} is not a gave.train checkpoint that loads safely: "
-                              f"{str(e).splitlines()[0][:300]}") from e
+        raise NotTrainFormat(f"{path} is not a gave.train checkpoint that loads safely: {first_line(e)}") from e
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not a checkpoint written by gave.train (format {FORMAT})")
+        raise NotTrainFormat(f"{path} is not a checkpoint written by gave.train (format {FORMAT})")
+    for key, kind, what in (("model", dict, "the model's state dict"), ("step", int, "the step"),
+                            ("config", dict, "the training config")):
+        if not isinstance(ckpt.get(key), kind):
+            found = "missing" if key not in ckpt else f"a {type(ckpt[key]).__name__}"
+            raise CheckpointError(f"{path}: its {key!r} entry ({what}) is {found}: the file is damaged or was "
+                                  f"edited")
     return ckpt
 
 
@@ -129,7 +163,12 @@ def model_from_checkpoint(path_or_checkpoint, backend=None, source=None):
     if backend:
         config.backend = backend
     model = build_model(config)
-    model.load_state_dict(ckpt["model"])
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        raise CheckpointError(f"{source or 'the checkpoint'}: its weights do not fit the model its config describes "
+                              f"({config.model}, fusion {config.fusion}, n_grid {config.n_grid}, n_group "
+                              f"{config.n_group}, scales {config.scales}): {first_line(e)}") from e
     return model, config
 
 
@@ -184,7 +223,7 @@ def read_released(path):
     except pickle.UnpicklingError as e:
         raise CheckpointError(f"{path}: {e}") from e
     except Exception as e:
-        raise CheckpointError(f"{path} is not a released GAVE checkpoint: {str(e).splitlines()[0][:300]}") from e
+        raise CheckpointError(f"{path} is not a released GAVE checkpoint: {first_line(e)}") from e
 
 
 def released_encoder_state(state):
@@ -222,7 +261,7 @@ def load_model(path, backend="auto"):
         raise FileNotFoundError(f"no checkpoint file {path}")
     try:
         return model_from_checkpoint(path, backend or None)[0]
-    except CheckpointError as ours:
+    except NotTrainFormat as ours:
         try:
             released = read_released(path)
         except CheckpointError as theirs:

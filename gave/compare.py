@@ -21,8 +21,10 @@ import torch
 
 from . import evaluate, open3d_baselines
 from .checkpoint import LAST, load_model, pick_device
-from .config import DataConfig, TrainConfig, whole_number
+from .clone import SEVEN_SCENES
+from .config import DataConfig, TrainConfig, device_flag, whole_number
 from .data import InMemory, build_dataset
+from .errors import add_debug_flag, reported
 from .train import train, training_set
 
 # key -> (row name, model, fusion)
@@ -163,11 +165,11 @@ def _parser():
     p.add_argument("--steps", type=whole_number(1), default=300)
     p.add_argument("--batch-size", type=whole_number(1), default=8)
     p.add_argument("--size", type=whole_number(16), default=128)
-    p.add_argument("--device", default="auto")
+    p.add_argument("--device", type=device_flag, default="auto", help="auto | cpu | cuda | cuda:N")
     p.add_argument("--amp", action="store_true")
     p.add_argument("--runs", default="runs/compare", help="checkpoints and training logs")
     p.add_argument("--out", default="results/comparison", help="tables, JSON and plots")
-    p.add_argument("--7scenes-root", dest="root_7scenes", default="../shared/data/7scenes-redkitchen",
+    p.add_argument("--7scenes-root", dest="root_7scenes", default=SEVEN_SCENES,
                    help="the 7-Scenes sequence in the 3DMatch layout (default: the shared data beside a clone)")
     p.add_argument("--overwrite", action="store_true", help="train again where --runs holds runs of this plan")
     p.add_argument("--limit", type=whole_number(1), default=None, help="evaluate the first N held-out pairs only")
@@ -176,7 +178,7 @@ def _parser():
     p.add_argument("--baselines", default=None,
                    help=f"comma-separated rows from {list(BASELINE_ROWS)} ('' for none; default: sift and identity, "
                         f"and the Open3D ones where open3d is installed)")
-    return p
+    return add_debug_flag(p)
 
 
 # Baselines' rows: --baselines name -> row name.
@@ -266,6 +268,7 @@ def run(argv=None):
     return table, verdict
 
 
+@reported("python -m gave.compare")
 def main(argv=None):
     run(argv)
 

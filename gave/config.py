@@ -7,8 +7,15 @@ import argparse
 import dataclasses
 import math
 import os
+import re
 from dataclasses import dataclass, field, fields
 from typing import Optional
+
+from bilateral_slice import BACKENDS
+
+from .encoder import FUSIONS
+from .errors import UserError
+from .models import MODELS
 
 
 def _option(default, help=None, low=None, high=None, choices=None, check=None):
@@ -30,13 +37,17 @@ def check_frames(text):
 
 
 def parse_intrinsics(text):
-    """'fx,fy,cx,cy' -> four positive finite floats (cx, cy may be any finite number)."""
+    """'fx,fy,cx,cy' -> four floats: fx, fy positive, all within gave.data.io's MAX_INTRINSIC."""
+    from .data.io import MAX_INTRINSIC
+
     try:
         values = tuple(float(x) for x in text.split(","))
     except ValueError:
         values = ()
-    if len(values) != 4 or not all(math.isfinite(v) for v in values) or min(values[:2]) <= 0:
-        raise ValueError(f"expected fx,fy,cx,cy (four finite numbers, fx and fy positive), got {text!r}")
+    if (len(values) != 4 or not all(math.isfinite(v) and abs(v) <= MAX_INTRINSIC for v in values)
+            or min(values[:2]) <= 0):
+        raise ValueError(f"expected fx,fy,cx,cy (four finite numbers within {MAX_INTRINSIC:g} pixels, fx and fy "
+                         f"positive), got {text!r}")
     return values
 
 
@@ -49,6 +60,22 @@ def _check_intrinsics(text):
 
 
 DATASETS = ("synthetic", "scannet", "3dmatch", "tum")
+# The split names of the datasets that have splits; the recorded sequences (3dmatch, tum)
+# have none (--frames takes a part of each) and accept any of these.
+ALL_SPLITS = ("train", "valid", "test", "all")
+
+
+def dataset_splits(dataset):
+    """The --split values a dataset takes (imported here: gave.data imports this module)."""
+    from .data.readers import SCANNET_SPLIT_FILES
+    from .data.synthetic import SPLITS
+
+    return {"synthetic": SPLITS, "scannet": tuple(SCANNET_SPLIT_FILES) + ("all",)}.get(dataset, ALL_SPLITS)
+
+
+def check_device(name):
+    """None for auto, cpu, cuda or cuda:N, else what is wrong."""
+    return None if re.fullmatch(r"auto|cpu|cuda(:[0-9]+)?", name) else f"expected auto, cpu, cuda or cuda:N, got {name!r}"
 
 
 @dataclass
@@ -57,7 +84,7 @@ class DataConfig:
 
     dataset: str = _option("synthetic", "synthetic | scannet | 3dmatch | tum", choices=DATASETS)
     root: Optional[str] = _option(None, "the dataset's folder (all but synthetic)")
-    split: str = _option("train", "synthetic: train | test; scannet: train | valid | test | all")
+    split: str = _option("train", "synthetic: train | test; scannet: train | valid | test | all", choices=ALL_SPLITS)
     frames: str = _option("0:1", "fraction range of each sequence's frames, e.g. 0:0.7", check=check_frames)
     spacing: int = _option(20, "frames between the two views of a pair", low=1)
     size: int = _option(128, "square image size, a multiple of 8", low=16, check=lambda v: None if v % 8 == 0
@@ -72,16 +99,13 @@ class DataConfig:
 @dataclass
 class TrainConfig:
     # model
-    model: str = _option("gave", "gave | urr-rgb | urr-rgbd (UR&R's RGB and RGB-D encoders)",
-                         choices=("gave", "urr-rgb", "urr-rgbd"))
-    fusion: str = _option("llt", "GAVE's fusion strategy", choices=("llt", "llt_no_guidance", "affine", "concat",
-                                                                    "none", "mhca"))
+    model: str = _option("gave", "gave | urr-rgb | urr-rgbd (UR&R's RGB and RGB-D encoders)", choices=MODELS)
+    fusion: str = _option("llt", "GAVE's fusion strategy", choices=FUSIONS)
     n_grid: int = _option(3, "GAVE: depth bins of the bilateral grids", low=1)
     n_group: int = _option(16, "GAVE: channel groups of the LLT layers (divides 64)", low=1,
                            check=lambda v: None if 64 % v == 0 else f"must divide 64, got {v}")
     scales: int = _option(2, "GAVE: scales of LLT fusion", low=1, high=3)
-    backend: str = _option("auto", "bilateral_slice backend of the LLT layers",
-                           choices=("auto", "native", "warp", "reference"))
+    backend: str = _option("auto", "bilateral_slice backend of the LLT layers", choices=("auto",) + BACKENDS)
     supervised: bool = _option(False, "ground-truth pose loss instead of UR&R's losses")
     # data
     data: DataConfig = field(default_factory=DataConfig)
@@ -94,10 +118,11 @@ class TrainConfig:
     eps: float = _option(1e-4, "Adam's eps", check=lambda v: None if v > 0 else "must be > 0")
     weight_decay: float = _option(1e-6, "Adam's weight decay", low=0.0)
     seed: int = _option(0, "initial weights, synthetic scenes, data order and the alignment's subsets", low=0)
-    device: str = _option("auto", "auto | cpu | cuda | cuda:N")
+    device: str = _option("auto", "auto | cpu | cuda | cuda:N", check=check_device)
     amp: bool = _option(False, "bfloat16 autocast of the encoder (CUDA)")
     # output
-    out: str = _option("runs/gave", "the run's folder: checkpoint, logs")
+    out: str = _option("runs/gave", "the run's folder: checkpoint, logs",
+                       check=lambda v: None if v.strip() else "must name a folder, got ''")
     log_every: int = _option(10, "steps between log rows", low=1)
     checkpoint_every: int = _option(100, "steps between checkpoints", low=1)
     resume: bool = _option(False, "continue the run in --out where it stopped")
@@ -133,7 +158,7 @@ def _option_fields(cls):
     return [f for f in fields(cls) if f.name != "data"]
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """An option (flag, file entry or checkpoint value) that cannot be used; the message
     names it and what is expected."""
 
@@ -165,6 +190,28 @@ def merge(config, values, source):
     return out
 
 
+def _yaml_without_duplicates(stream, path):
+    """yaml.safe_load, except that a key given twice in one mapping is an error naming it
+    (YAML would keep the last silently; TOML refuses it itself)."""
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    def mapping(loader, node, deep=False):
+        seen = {}
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise ConfigError(f"{path}, line {key_node.start_mark.line + 1}: option {key!r} is given twice "
+                                  f"(first on line {seen[key]})")
+            seen[key] = key_node.start_mark.line + 1
+        return loader.construct_mapping(node, deep=deep)
+
+    Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, mapping)
+    return yaml.load(stream, Loader=Loader)
+
+
 def read_file(path):
     if not os.path.isfile(path):
         raise ConfigError(f"config file not found: {path}")
@@ -175,10 +222,8 @@ def read_file(path):
             with open(path, "rb") as f:
                 data = tomllib.load(f)
         elif path.endswith((".yaml", ".yml")):
-            import yaml
-
             with open(path, encoding="utf-8") as f:
-                data = yaml.safe_load(f) or {}
+                data = _yaml_without_duplicates(f, path) or {}
         else:
             raise ConfigError(f"config file must be .yaml, .yml or .toml, got {path}")
     except (OSError, ValueError) as e:
@@ -189,6 +234,16 @@ def read_file(path):
         raise ConfigError(f"{path}: cannot read it: {e}") from e
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping of option names to values")
+    return data
+
+
+def check_data(data, source="command line"):
+    """The checks across data options, once every source is merged: the split must be one
+    of the dataset's."""
+    splits = dataset_splits(data.dataset)
+    if data.split not in splits:
+        raise ConfigError(f"{source}: option 'split' must be one of {list(splits)} for the {data.dataset} dataset, "
+                          f"got {data.split!r}")
     return data
 
 
@@ -209,6 +264,14 @@ def _flag_type(f):
         return value
 
     return parse
+
+
+def device_flag(text):
+    """An argparse type for --device: auto, cpu, cuda or cuda:N."""
+    problem = check_device(text)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text
 
 
 def whole_number(low):
@@ -253,15 +316,28 @@ def given_options(args, cls):
             if getattr(args, f.name, None) is not None}
 
 
+def given_values(args):
+    """What a training command line gives: its --config file's options (read here, once)
+    and its flags, which override them."""
+    return {"file": read_file(args.config) if args.config else {}, "source": args.config,
+            "flags": dict(given_options(args, TrainConfig), **given_options(args, DataConfig))}
+
+
+def config_from(given):
+    """The TrainConfig of given_values(args): the defaults, the file, then the flags."""
+    config = TrainConfig()
+    if given["source"]:
+        config = merge(config, given["file"], given["source"])
+    config = merge(config, given["flags"], "command line")
+    check_data(config.data)
+    return config
+
+
 def from_args(args, parser=None):
     """Defaults, then --config's file, then the flags that were given. With a parser, a
     bad file or value is its error (exit status 2, no traceback)."""
     try:
-        config = TrainConfig()
-        if args.config:
-            config = merge(config, read_file(args.config), args.config)
-        given = dict(given_options(args, TrainConfig), **given_options(args, DataConfig))
-        return merge(config, given, "command line")
+        return config_from(given_values(args))
     except ConfigError as e:
         if parser is None:
             raise
@@ -271,7 +347,7 @@ def from_args(args, parser=None):
 def data_from_args(args, defaults, parser=None):
     """The DataConfig of a command line made with add_options(parser, DataConfig, defaults)."""
     try:
-        return merge(defaults, given_options(args, DataConfig), "command line")
+        return check_data(merge(defaults, given_options(args, DataConfig), "command line"))
     except ConfigError as e:
         if parser is None:
             raise

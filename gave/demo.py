@@ -12,16 +12,18 @@ import sys
 
 from . import evaluate, open3d_baselines
 from .checkpoint import LAST, pick_device
-from .config import DataConfig, TrainConfig, whole_number
+from .clone import COMMITTED_GAVE_64
+from .config import DataConfig, TrainConfig, device_flag, whole_number
+from .errors import add_debug_flag, reported
 from .train import train
 
 # A small GAVE trained on the real 7-Scenes frames (results/comparison-cpu-64px/README.md),
 # committed in the repository: found beside a clone, not in an installed wheel.
-PRETRAINED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results",
-                          "comparison-cpu-64px", "gave_7scenes_seed0_fp16.pt")
+PRETRAINED = COMMITTED_GAVE_64
 PRETRAINED_ROW = "GAVE (committed, trained on 7-Scenes)"
 
 
+@reported("python -m gave.demo")
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m gave.demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="runs/demo", help="checkpoint, logs and result tables go here")
@@ -30,11 +32,12 @@ def main(argv=None):
     p.add_argument("--size", type=whole_number(16), default=64, help="square image size (a multiple of 8)")
     p.add_argument("--scenes", type=whole_number(1), default=24, help="synthetic training scenes")
     p.add_argument("--eval-scenes", type=whole_number(1), default=12, help="held-out synthetic scenes")
-    p.add_argument("--device", default="auto")
+    p.add_argument("--device", type=device_flag, default="auto", help="auto | cpu | cuda | cuda:N")
     p.add_argument("--seed", type=whole_number(0), default=0)
     p.add_argument("--pretrained", default=PRETRAINED,
                    help="also evaluate this checkpoint ('' for none; default: the committed 7-Scenes GAVE of a clone)")
     p.add_argument("--overwrite", action="store_true", help="train again where --out holds an earlier demo")
+    add_debug_flag(p)
     args = p.parse_args(argv)
     if args.size % 8:
         p.error(f"argument --size: must be a multiple of 8, got {args.size}")

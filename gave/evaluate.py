@@ -10,6 +10,7 @@ import csv
 import hashlib
 import json
 import os
+import re
 import sys
 
 import torch
@@ -17,11 +18,15 @@ from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
 from . import metrics, open3d_baselines
-from .checkpoint import CheckpointError, load_model, pick_device
-from .config import DataConfig, add_options, data_from_args, whole_number
+from bilateral_slice import BACKENDS
+
+from .checkpoint import load_model, pick_device
+from .config import ConfigError, DataConfig, add_options, data_from_args, device_flag, whole_number
 from .data import build_dataset
 from .geometry import backproject
+from .errors import add_debug_flag, reported
 from .pipeline import ALIGNMENTS
+from .run_folder import require_writable
 from .sift import ransac_rigid, sift_matches
 
 BASELINES = ("identity", "oracle", "sift") + open3d_baselines.NAMES
@@ -254,12 +259,38 @@ def _parser():
     p.add_argument("--alignment", choices=sorted(ALIGNMENTS), default="boost",
                    help="the randomized Procrustes' subsets: boost (the paper's evaluation, 100 of 20; default) "
                         "or train (those of training)")
-    p.add_argument("--backend", default="auto", choices=("auto", "native", "warp", "reference"),
+    p.add_argument("--backend", default="auto", choices=("auto",) + BACKENDS,
                    help="bilateral_slice backend of GAVE's LLT layers")
-    p.add_argument("--device", default="auto")
+    p.add_argument("--device", type=device_flag, default="auto", help="auto | cpu | cuda | cuda:N")
     p.add_argument("--seed", type=whole_number(0), default=0)
-    p.add_argument("--out", default="results/eval")
-    return p
+    p.add_argument("--out", default="results/eval", help="where the tables go (checked to be writable first)")
+    return add_debug_flag(p)
+
+
+# A row name before "=" in --checkpoint NAME=PATH: no path separator, no "=".
+_ROW_NAME = re.compile(r"[^=/\\]+")
+
+
+def checkpoint_rows(specs):
+    """{row name: path} of --checkpoint values, PATH or NAME=PATH: a value that is an
+    existing file is a path whole (runs/lr=1e-4/last.pt), else it splits at its first "="
+    where what comes before is a name. A row name defaults to the checkpoint's folder's
+    name; two rows of one name are an error naming both files."""
+    rows, sources = {}, {}
+    for spec in specs:
+        name, sep, rest = spec.partition("=")
+        if os.path.isfile(spec) or not sep or not _ROW_NAME.fullmatch(name):
+            name, path = None, spec
+        else:
+            path = rest
+        if not os.path.isfile(path):
+            raise ConfigError(f"--checkpoint: no file {path}" + (f" (from {spec!r})" if path != spec else ""))
+        name = name or os.path.basename(os.path.dirname(os.path.abspath(path))) or path
+        if name in rows:
+            raise ConfigError(f"--checkpoint: two rows would be named {name!r} ({sources[name]} and {spec}): "
+                              f"name them, --checkpoint NAME=PATH")
+        rows[name], sources[name] = path, spec
+    return rows
 
 
 def methods_for(checkpoints, baselines, device, alignment="boost", backend="auto", seed=0, open3d_resolution="eval"):
@@ -288,9 +319,10 @@ def evaluate_and_write(methods, data, device, out, title, seed=0, limit=None, ba
     dataset = build_dataset(data, seed=seed, full_resolution=full_resolution)
     if limit:
         dataset = Subset(dataset, range(min(limit, len(dataset))))
+    require_writable(out)  # before the work: a run must not end in a folder it cannot write
     results = evaluate(methods, dataset, device, batch_size)
-    text = write(results, out, title.format(pairs=len(dataset)))
-    print_text(text)
+    print_text(markdown(results, title.format(pairs=len(dataset))))  # the tables first, whatever the writing does
+    write(results, out, title.format(pairs=len(dataset)))
     print(f"wrote {out}/results.md, results.json, results.csv", file=sys.stderr)
     return results
 
@@ -303,12 +335,10 @@ def run(argv=None):
     baselines = [b for b in args.baselines.split(",") if b]
     if not args.checkpoint and not baselines:
         parser.error("nothing to evaluate: give --checkpoint and/or --baselines")
-    checkpoints = {}
-    for spec in args.checkpoint:
-        name, _, path = spec.rpartition("=")
-        if not os.path.isfile(path):
-            parser.error(f"--checkpoint: no file {path}")
-        checkpoints[name or os.path.basename(os.path.dirname(os.path.abspath(path))) or path] = path
+    try:
+        checkpoints = checkpoint_rows(args.checkpoint)
+    except ConfigError as e:
+        parser.error(str(e))
     full = args.open3d_resolution == "full" and any(b in open3d_baselines.NAMES for b in baselines)
     if full and data.dataset == "synthetic":
         parser.error("--open3d-resolution full: the synthetic pairs exist at the evaluation size only")
@@ -316,13 +346,14 @@ def run(argv=None):
     try:
         methods = methods_for(checkpoints, baselines, device, args.alignment, args.backend, args.seed,
                               args.open3d_resolution)
-    except (CheckpointError, ValueError, ImportError) as e:
+    except (ValueError, ImportError) as e:  # a bad checkpoint or baseline name
         parser.error(str(e))
     title = (f"Evaluation on {data.dataset} ({data.split}, {{pairs}} pairs, {data.size}x{data.size}, "
              f"{args.alignment} alignment)")
     return evaluate_and_write(methods, data, device, args.out, title, args.seed, args.limit, args.batch_size, full)
 
 
+@reported("python -m gave.evaluate")
 def main(argv=None):
     run(argv)  # console scripts exit with main()'s return value: keep it None
 

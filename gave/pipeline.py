@@ -30,10 +30,10 @@ class Registration(nn.Module):
     features=(f0, f1), from self.features, gives them computed beforehand (evaluation
     encodes each frame once, gave.evaluate.ViewFeatures)."""
 
-    def __init__(self, encoder, top=200):
+    def __init__(self, encoder, top=200, amp=False):
         super().__init__()
         self.encoder, self.top = encoder, top
-        self.amp = False  # bfloat16 autocast of the encoder (set by the trainer, CUDA)
+        self.amp = amp  # bfloat16 autocast of the encoder (training's --amp, CUDA)
 
     def features(self, rgb, depth):
         d = preprocess_depth(depth, rgb)

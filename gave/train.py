@@ -6,10 +6,12 @@ rank-0 logging and checkpoints). Checkpoints (gave/checkpoint.py) are written at
 and hold model, optimiser, step and config; --resume continues exactly with the
 checkpoint's config (the data order and the alignment's random subsets are functions of
 (seed, step), not of a running state). A folder that holds a run is never overwritten
-unless --overwrite says so, and nothing is written before the data and model are ready.
+unless --overwrite says so, one process owns a run folder while it trains (its lock), and
+nothing else is written before the data and model are ready.
 """
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import os
@@ -24,11 +26,12 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
-from .checkpoint import (LAST, build_model, checkpoint_config, load_checkpoint, pick_device,
+from .checkpoint import (LAST, CheckpointError, build_model, checkpoint_config, load_checkpoint, pick_device,
                          remove_stale_temporaries, save_atomic, training_checkpoint)
-from .config import (RESUMABLE, ConfigError, DataConfig, TrainConfig, add_arguments, from_args, given_options,
-                     read_file)
+from .config import RESUMABLE, ConfigError, add_arguments, config_from, given_values
 from .data import InMemory, build_dataset
+from .errors import add_debug_flag, first_line, reported
+from .run_folder import owned
 
 def _step_generator(config, step, rank):
     # The alignment's random subsets depend only on (seed, step, rank): resumable exactly.
@@ -56,7 +59,8 @@ class Logger:
 
     def __init__(self, out, resume_step=None):
         """resume_step: the checkpoint's step when resuming (rows after it, logged before a
-        kill, are dropped: the resumed run logs those steps again), else None (a new log)."""
+        kill, are dropped from log.csv and, by TensorBoard's purge_step, from the event
+        files: the resumed run logs those steps again), else None (a new log)."""
         self.csv_path = os.path.join(out, "log.csv")
         new = resume_step is None or not os.path.exists(self.csv_path)
         if not new:
@@ -68,7 +72,8 @@ class Logger:
         try:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.tb = SummaryWriter(os.path.join(out, "tensorboard"))
+            purge = None if resume_step is None else resume_step + 1
+            self.tb = SummaryWriter(os.path.join(out, "tensorboard"), purge_step=purge)
         except ImportError:
             self.tb = None
             warnings.warn("tensorboard is not installed: logging to CSV only (pip install tensorboard)")
@@ -101,22 +106,26 @@ def _truncate_log(path, step):
 
 
 def existing_run(out):
-    """The step of the checkpoint in `out` (None when it holds none)."""
+    """What the checkpoint in `out` is ("a checkpoint at step N", "an unreadable
+    checkpoint"), None when it holds none."""
     path = os.path.join(out, LAST)
     if not os.path.exists(path):
         return None
     try:
-        return load_checkpoint(path)["step"]
-    except ValueError:
-        return "unreadable"
+        return f"a checkpoint at step {load_checkpoint(path)['step']}"
+    except CheckpointError:
+        return "an unreadable checkpoint"
 
 
 def resumed_config(config, given, source):
-    """The config a resumed run continues with: the checkpoint's, with those given options
-    that may change on resume (RESUMABLE); another given option that contradicts the
-    checkpoint is an error naming it."""
-    ckpt = load_checkpoint(os.path.join(config.out, LAST))
-    saved = checkpoint_config(ckpt, os.path.join(config.out, LAST))
+    """(The config a resumed run continues with, the checkpoint): the checkpoint's config,
+    with those given options that may change on resume (RESUMABLE); another given option
+    that contradicts the checkpoint is an error naming it."""
+    last = os.path.join(config.out, LAST)
+    if not os.path.exists(last):
+        raise FileNotFoundError(f"--resume: no checkpoint at {last}")
+    ckpt = load_checkpoint(last)
+    saved = checkpoint_config(ckpt, last)
     flat_saved = dict(dataclasses.asdict(saved), **dataclasses.asdict(saved.data))
     given = dict(given)
     if isinstance(given.get("data"), dict):  # a config file's [data] table
@@ -163,10 +172,18 @@ def training_set(config, progress=True):
     return InMemory(dataset, config.workers, progress) if config.cache else dataset
 
 
-def train(config, progress=True, dataset=None):
+def train(config, progress=True, dataset=None, checkpoint=None):
     """Train and return the (unwrapped) Registration model. Under torchrun (WORLD_SIZE > 1)
     each process trains its shard: NCCL on CUDA, gloo on CPU. `dataset`, when given, is
-    training_set(config) made earlier (runs that share their pairs load them once)."""
+    training_set(config) made earlier (runs that share their pairs load them once);
+    `checkpoint`, with config.resume, the one resumed_config read. Rank 0 owns config.out
+    for the run (gave.run_folder): a second run into it is refused."""
+    rank = int(os.environ.get("RANK", "0"))
+    with owned(config.out) if rank == 0 else contextlib.nullcontext():
+        return _train(config, progress, dataset, checkpoint)
+
+
+def _train(config, progress, dataset, checkpoint):
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -177,33 +194,35 @@ def train(config, progress=True, dataset=None):
             torch.cuda.set_device(device)
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if config.amp and device.type != "cuda":
-        raise ValueError("--amp needs a CUDA device")
+        raise ConfigError(f"--amp needs a CUDA device (bfloat16 autocast), not {device}")
     is_main = rank == 0
     last = os.path.join(config.out, LAST)
     ckpt = None
     if config.resume:
         if not os.path.exists(last):
             raise FileNotFoundError(f"--resume: no checkpoint at {last}")
-        ckpt = load_checkpoint(last)
+        ckpt = checkpoint if checkpoint is not None else load_checkpoint(last)
     elif not config.overwrite and (held := existing_run(config.out)) is not None:
-        raise FileExistsError(f"{config.out} holds a checkpoint at step {held}: pass --resume to "
-                              f"continue it, --overwrite to start again there, or choose another --out")
+        raise FileExistsError(f"{config.out} holds {held}: pass --resume to continue it, --overwrite to start "
+                              f"again there, or choose another --out")
     torch.manual_seed(config.seed)  # the same initial weights on every rank
     model = build_model(config).to(device)
-    model.amp = config.amp
     optimiser = torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps,
                                  weight_decay=config.weight_decay)
     step = 0
     if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        optimiser.load_state_dict(ckpt["optimizer"])
+        try:
+            model.load_state_dict(ckpt["model"])
+            optimiser.load_state_dict(ckpt["optimizer"])
+        except (KeyError, RuntimeError, ValueError) as e:
+            raise CheckpointError(f"{last}: does not resume this model and optimiser ({first_line(e)})") from e
         step = ckpt["step"]
     # The data before anything is written: a run that cannot read its data leaves the folder as it was.
     if dataset is None:
         dataset = training_set(config, progress=is_main and progress)
     if len(dataset) < config.batch_size * world:
-        raise ValueError(f"the dataset has {len(dataset)} pairs, fewer than one batch of "
-                         f"{config.batch_size} per process x {world} processes")
+        raise ConfigError(f"--batch-size {config.batch_size}: the dataset has {len(dataset)} pairs, fewer than one "
+                          f"batch of {config.batch_size} per process x {world} processes")
     state = {"logger": None}
 
     def prepare_output():
@@ -281,27 +300,30 @@ def _clear_run(out):
     shutil.rmtree(os.path.join(out, "tensorboard"), ignore_errors=True)
 
 
+@reported("python -m gave.train")
 def main(argv=None):
-    parser = add_arguments(argparse.ArgumentParser(
+    parser = add_debug_flag(add_arguments(argparse.ArgumentParser(
         prog="python -m gave.train", description="Train GAVE (or a UR&R baseline) on RGB-D pairs.",
         epilog="--resume continues the run in --out with its checkpoint's config; of the options only "
-               + ", ".join("--" + n.replace("_", "-") for n in RESUMABLE) + " may change then."))
+               + ", ".join("--" + n.replace("_", "-") for n in RESUMABLE) + " may change then.")))
     args = parser.parse_args(argv)
-    config = from_args(args, parser)
+    try:
+        given = given_values(args)  # the --config file is read here, once
+        config = config_from(given)
+    except ConfigError as e:
+        parser.error(str(e))
     if config.resume and config.overwrite:
         parser.error("--resume continues a run and --overwrite starts one again: pass one of them")
-    if config.resume:
-        given = dict(given_options(args, TrainConfig), **given_options(args, DataConfig))
-        if args.config:
-            given = dict(read_file(args.config), **given)
-        try:
-            config, _ = resumed_config(config, given, "--resume")
-        except FileNotFoundError as e:
-            parser.error(f"--resume: {e}")
-        except (ConfigError, ValueError) as e:
-            parser.error(str(e))
     try:
-        train(config)
+        # Rank 0 owns the folder before it reads the checkpoint it resumes (train() holds it again).
+        with owned(config.out) if int(os.environ.get("RANK", "0")) == 0 else contextlib.nullcontext():
+            checkpoint = None
+            if config.resume:
+                try:
+                    config, checkpoint = resumed_config(config, dict(given["file"], **given["flags"]), "--resume")
+                except ConfigError as e:
+                    parser.error(str(e))
+            train(config, checkpoint=checkpoint)
     except KeyboardInterrupt:
         sys.exit(130)
     finally:

@@ -85,11 +85,7 @@ def test_sweep_refuses_malformed_parts(flag, value):
     assert run.returncode != 0 and f"{flag}: expected" in run.stderr
 
 
-SHARED_7SCENES = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "7scenes-redkitchen")
-
-
-@pytest.mark.skipif(not os.path.isdir(SHARED_7SCENES), reason=f"the shared 7-Scenes frames are not at {SHARED_7SCENES}")
-def test_evaluate_benchmark_splits_the_wall_time_into_stages(tmp_path):
+def test_evaluate_benchmark_splits_the_wall_time_into_stages(tmp_path, seven_scenes):
     """Two real pairs through gave.evaluate: every stage took time, the stages add up to the
     wall time, and a run beside itself as its baseline reports the same metrics."""
     import json
@@ -126,8 +122,7 @@ def test_evaluate_benchmark_options_are_usage_errors(flag, value):
 
 
 
-@pytest.mark.skipif(not os.path.isdir(SHARED_7SCENES), reason=f"the shared 7-Scenes frames are not at {SHARED_7SCENES}")
-def test_train_benchmark_times_steps_stages_and_a_loss_curve(tmp_path):
+def test_train_benchmark_times_steps_stages_and_a_loss_curve(tmp_path, seven_scenes):
     """Real pairs through gave.train's step: both data paths timed, every stage took time and
     the stages add up to the instrumented step; with itself as the baseline, the speed-up
     columns and the loss plot of two equal curves (same seed, same data)."""

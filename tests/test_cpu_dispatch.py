@@ -19,6 +19,13 @@ def isas():
     return torch.ops.bilateral_slice._cpu_isas()
 
 
+def _several_paths():
+    """The comparisons need two paths: on a CPU with only the baseline they would compare
+    it with itself."""
+    if _extension.C is not None and len(isas()) < 2:
+        pytest.skip(f"this CPU runs one instruction-set path only ({isas()}): nothing to compare it with")
+
+
 def run(isa, grid, guide, inp, gout, case):
     ops = torch.ops.bilateral_slice
     args = (case["groups"], case["has_offset"], case["mode"])
@@ -39,6 +46,7 @@ def test_the_baseline_path_is_always_there_and_the_best_comes_first():
 @settings(max_examples=25, deadline=None)
 @given(case=st.one_of(op_cases(), fixed_shape_cases()))
 def test_every_instruction_set_gives_the_same_bits(dtype, case):
+    _several_paths()
     grid, guide, inp, gout = make_tensors(case, dtype)
     results = {isa: run(isa, grid, guide, inp, gout, case) for isa in isas()}
     for isa, got in results.items():
@@ -48,6 +56,7 @@ def test_every_instruction_set_gives_the_same_bits(dtype, case):
 
 def test_llt_sized_channels_take_the_same_bits_on_every_path():
     # 256 grid channels: the AVX-512 path's 16x16 block transposes and the wide blends.
+    _several_paths()
     case = dict(B=1, groups=16, kin=4, kout=4, has_offset=False, mode="llt", GD=3, GH=8, GW=8, H=40, W=37,
                 guide_range=(-0.2, 1.2), seed=3)
     grid, guide, inp, gout = make_tensors(case, torch.float32)

@@ -18,7 +18,6 @@ from gave.geometry import backproject, project, transform
 from gave.metrics import rotation_error
 
 K_FIX = np.array([[60.0, 0, 40.0], [0, 60.0, 30.0], [0, 0, 1]])
-SHARED_7SCENES = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "7scenes-redkitchen")
 
 
 def _rot(axis, deg):
@@ -305,13 +304,8 @@ def test_build_dataset_errors():
         build_dataset(DataConfig(dataset="3dmatch", root="x", frames="0.7"))
 
 
-needs_7scenes = pytest.mark.skipif(not os.path.isdir(SHARED_7SCENES),
-                                   reason=f"the real 7-Scenes sequence is not at {SHARED_7SCENES}")
-
-
-@needs_7scenes
-def test_7scenes_sequence_reads_in_the_3dmatch_layout():
-    seqs = threedmatch(SHARED_7SCENES)
+def test_7scenes_sequence_reads_in_the_3dmatch_layout(seven_scenes):
+    seqs = threedmatch(seven_scenes)
     assert len(seqs) == 1 and len(seqs[0]) == 250
     ds = FramePairs(seqs, spacing=20, size=64)
     assert len(ds) == 245  # every frame but the last five has a partner 20 frames on
@@ -322,6 +316,6 @@ def test_7scenes_sequence_reads_in_the_3dmatch_layout():
         _check_relative_pose(item, f0.pose, f1.pose)
         angles.append(rotation_error(item["Rt"][None, :, :3], torch.eye(3)[None]).item())
     assert 2 < np.mean(angles) < 15  # the README: about 7 degrees between frames 20 apart
-    train, held_out = (build_dataset(DataConfig(dataset="3dmatch", root=SHARED_7SCENES, frames=f, size=64))
+    train, held_out = (build_dataset(DataConfig(dataset="3dmatch", root=seven_scenes, frames=f, size=64))
                        for f in ("0:0.7", "0.7:1"))
     assert {p[0].number for p in train.pairs}.isdisjoint(p[0].number for p in held_out.pairs)

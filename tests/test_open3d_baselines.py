@@ -15,9 +15,6 @@ from gave.metrics import rotation_error, translation_error
 
 pytest.importorskip("open3d", reason="the Open3D baselines need open3d (pip install -e '.[baselines]', "
                                      "on Debian also apt-get install libusb-1.0-0)")
-SHARED_7SCENES = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "7scenes-redkitchen")
-needs_7scenes = pytest.mark.skipif(not os.path.isdir(SHARED_7SCENES),
-                                   reason=f"the shared 7-Scenes frames are not at {SHARED_7SCENES}")
 
 
 def _errors(Rt, Rt_gt):
@@ -26,17 +23,16 @@ def _errors(Rt, Rt_gt):
     return rotation_error(Rt[:, :, :3], Rt_gt[:, :, :3]).item(), translation_error(Rt[:, :, 3], Rt_gt[:, :, 3]).item()
 
 
-def _real_pair():
-    return build_dataset(DataConfig(dataset="3dmatch", root=SHARED_7SCENES, frames="0.7:1"))[0]
+def _real_pair(root):
+    return build_dataset(DataConfig(dataset="3dmatch", root=root, frames="0.7:1"))[0]
 
 
-@needs_7scenes
 @pytest.mark.parametrize("name", ["o3d-odometry", "o3d-odometry+icp", "o3d-fpfh+icp"])
-def test_odometry_and_refined_registration_are_accurate_on_a_real_pair(name):
+def test_odometry_and_refined_registration_are_accurate_on_a_real_pair(name, seven_scenes):
     """A held-out pair 20 frames apart at 128x128 (the identity is 7 degrees, 10 cm off):
     RGB-D odometry and either registration refined by ICP land within a degree or two
     and a few centimetres, and return a rotation."""
-    item = _real_pair()
+    item = _real_pair(seven_scenes)
     Rt = open3d_baselines.register(name, item["rgb0"], item["depth0"], item["rgb1"], item["depth1"], item["K"])
     assert Rt.shape == (3, 4) and Rt.dtype == np.float64
     R = torch.tensor(Rt[:, :3])
@@ -46,11 +42,10 @@ def test_odometry_and_refined_registration_are_accurate_on_a_real_pair(name):
     assert rot < 1.5 and trans < 3, (rot, trans)
 
 
-@needs_7scenes
-def test_fpfh_ransac_is_a_coarse_global_registration_that_icp_refines():
+def test_fpfh_ransac_is_a_coarse_global_registration_that_icp_refines(seven_scenes):
     """FPFH + RANSAC at its 5 cm voxel: far better than the identity in rotation, a coarse
     start in translation, which ICP then refines."""
-    item = _real_pair()
+    item = _real_pair(seven_scenes)
     pair = (item["rgb0"], item["depth0"], item["rgb1"], item["depth1"], item["K"])
     coarse = _errors(open3d_baselines.register("o3d-fpfh", *pair), item["Rt"])
     refined = _errors(open3d_baselines.register("o3d-fpfh+icp", *pair), item["Rt"])
@@ -83,37 +78,34 @@ def test_an_icp_that_slides_off_the_surfaces_keeps_its_starting_pose():
     np.testing.assert_array_equal(open3d_baselines.icp_refine(p0, p1, start), start)
 
 
-@needs_7scenes
-def test_odometry_and_icp_are_repeatable():
+def test_odometry_and_icp_are_repeatable(seven_scenes):
     """Open3D's odometry and ICP repeat to the last bits but for its parallel sums (1e-16),
     far below the tables' digits. (Its RANSAC runs on several threads and, seeded alike,
     has differed between two runs of the demo on one of 48 pairs: not tested here.)"""
-    item = build_dataset(DataConfig(dataset="3dmatch", root=SHARED_7SCENES, frames="0.7:1"))[1]
+    item = build_dataset(DataConfig(dataset="3dmatch", root=seven_scenes, frames="0.7:1"))[1]
     pair = (item["rgb0"], item["depth0"], item["rgb1"], item["depth1"], item["K"])
     for name in ("o3d-odometry", "o3d-odometry+icp"):
         first, again = (open3d_baselines.register(name, *pair, seed=3) for _ in range(2))
         np.testing.assert_allclose(first, again, rtol=0, atol=1e-12)
 
 
-@needs_7scenes
-def test_the_full_resolution_pairs_are_the_frames_own(tmp_path):
-    data = DataConfig(dataset="3dmatch", root=SHARED_7SCENES, frames="0.7:1")
+def test_the_full_resolution_pairs_are_the_frames_own(tmp_path, seven_scenes):
+    data = DataConfig(dataset="3dmatch", root=seven_scenes, frames="0.7:1")
     item = build_dataset(data, full_resolution=True)[0]
     full = item["full"]
     assert full["rgb0"].shape == (3, 480, 640) and full["depth0"].shape == (1, 480, 640)
-    intrinsics = np.loadtxt(os.path.join(SHARED_7SCENES, "camera-intrinsics.txt"))
+    intrinsics = np.loadtxt(os.path.join(seven_scenes, "camera-intrinsics.txt"))
     np.testing.assert_allclose(full["K"].numpy(), intrinsics, rtol=1e-6)  # the recording's own camera
     assert item["K"][0, 0] < full["K"][0, 0] / 3
-    rows = evaluate.run(["--dataset", "3dmatch", "--root", SHARED_7SCENES, "--frames", "0.7:1", "--limit", "2",
+    rows = evaluate.run(["--dataset", "3dmatch", "--root", seven_scenes, "--frames", "0.7:1", "--limit", "2",
                          "--baselines", "o3d-odometry", "--open3d-resolution", "full", "--out", str(tmp_path)])
     assert list(rows) == ["o3d-odometry (full resolution)"]
     assert rows["o3d-odometry (full resolution)"]["pairs"] == 2
 
 
-@needs_7scenes
-def test_evaluate_writes_a_row_per_baseline(tmp_path):
+def test_evaluate_writes_a_row_per_baseline(tmp_path, seven_scenes):
     names = ",".join(open3d_baselines.NAMES)
-    rows = evaluate.run(["--dataset", "3dmatch", "--root", SHARED_7SCENES, "--frames", "0.7:1", "--limit", "3",
+    rows = evaluate.run(["--dataset", "3dmatch", "--root", seven_scenes, "--frames", "0.7:1", "--limit", "3",
                          "--baselines", f"identity,{names}", "--out", str(tmp_path)])
     assert list(rows) == ["identity", *open3d_baselines.NAMES]
     table = (tmp_path / "results.md").read_text()

@@ -43,8 +43,20 @@ def test_identical_views_register_to_the_identity():
 
 
 def test_supervised_step_uses_the_true_pose():
+    torch.manual_seed(0)
     model = Registration(GAVEEncoder(), top=50).train()
     rgb, depth, K = _pair()
-    out = model(rgb, depth, rgb, depth, K, Rt_gt=torch.eye(3, 4)[None], supervised=True)
-    out["loss"].backward()
-    assert torch.isfinite(out["loss"])
+
+    def loss(Rt_gt):
+        return model(rgb, depth, rgb, depth, K, Rt_gt=Rt_gt[None], supervised=True,
+                     generator=torch.Generator().manual_seed(1))["loss"]
+
+    eye = torch.eye(3, 4)
+    moved = eye.clone()
+    moved[:, 3] = torch.tensor([0.2, 0.0, 0.0])
+    at_truth, elsewhere = loss(eye), loss(moved)
+    at_truth.backward()
+    # Identical views register near the identity: the loss is near zero at the true pose,
+    # and a true pose 20 cm away costs more than a hundred times as much.
+    assert torch.isfinite(at_truth) and elsewhere > 1e-3 and elsewhere > 100 * at_truth
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.parameters())

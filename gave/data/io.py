@@ -9,8 +9,14 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+from ..errors import UserError
 
-class DataError(ValueError):
+# Plausible pinhole intrinsics, in pixels: a larger focal length or principal point is a
+# unit or typing mistake (and overflows the projections downstream).
+MAX_INTRINSIC = 1e6
+
+
+class DataError(UserError, ValueError):
     """A dataset file is missing, unreadable or inconsistent; the message names it."""
 
 
@@ -119,6 +125,22 @@ def read_intrinsics(path):
         raise DataError(f"{path}, line {k}: intrinsics must be finite numbers, got {line!r}")
     if m.shape == (4, 4):
         m = m[:3, :3]
-    if m.shape != (3, 3) or m[0, 0] <= 0 or m[1, 1] <= 0:
-        raise DataError(f"{path}: expected intrinsics as a 3x3 (or 4x4) matrix with positive fx, fy")
+    if m.shape != (3, 3):
+        raise DataError(f"{path}: expected intrinsics as a 3x3 (or 4x4) matrix, got shape {m.shape}")
+    problem = pinhole_problem(m)
+    if problem:
+        raise DataError(f"{path}: {problem}")
     return m
+
+
+def pinhole_problem(K):
+    """None when K is [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy positive and every
+    value within MAX_INTRINSIC pixels, else what is wrong."""
+    K = np.asarray(K, dtype=np.float64)
+    if not np.array_equal(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
+        return f"expected a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got rows {K.tolist()}"
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        return f"expected positive fx and fy, got {K[0, 0]:g} and {K[1, 1]:g}"
+    if np.abs(K).max() > MAX_INTRINSIC:
+        return f"expected fx, fy, cx, cy and the skew within {MAX_INTRINSIC:g} pixels, got {K[:2].tolist()}"
+    return None

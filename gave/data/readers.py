@@ -111,11 +111,16 @@ def threedmatch(root, scenes=None):
     return [seq for name in names for seq in scene_sequences(os.path.join(root, name))]
 
 
-def _read_tum_list(path, columns, numeric=1):
-    """The rows of a TUM list file; the first `numeric` columns must be finite numbers."""
+def _read_tum_list(path, columns, numeric=1, quaternion=None):
+    """The rows of a TUM list file; the first `numeric` columns must be finite numbers, and
+    the four from column `quaternion` (0-based), where given, a non-zero quaternion."""
     rows = []
     with open(require_file(path), encoding="utf-8") as f:
-        for k, line in enumerate(f, 1):
+        try:
+            lines = f.readlines()
+        except UnicodeDecodeError as e:
+            raise DataError(f"{path}: not UTF-8 text (byte {e.start}: {e.reason})") from None
+        for k, line in enumerate(lines, 1):
             line = line.strip()
             if not line or line.startswith("#"):
                 continue
@@ -129,6 +134,8 @@ def _read_tum_list(path, columns, numeric=1):
                     ok = False
                 if not ok:
                     raise DataError(f"{path}, line {k}, column {c + 1}: expected a finite number, got {token!r}")
+            if quaternion is not None and not np.linalg.norm([float(v) for v in parts[quaternion:quaternion + 4]]) > 0:
+                raise DataError(f"{path}, line {k}: the quaternion (qx qy qz qw) is zero, not a rotation")
             rows.append(parts)
     if not rows:
         raise DataError(f"{path}: no entries")
@@ -172,7 +179,7 @@ def tum(root, K=None):
     K = np.asarray(K, dtype=np.float64)
     rgb = _read_tum_list(os.path.join(root, "rgb.txt"), 2)
     depth = _read_tum_list(os.path.join(root, "depth.txt"), 2)
-    gt = np.array(_read_tum_list(os.path.join(root, "groundtruth.txt"), 8, numeric=8), dtype=np.float64)
+    gt = np.array(_read_tum_list(os.path.join(root, "groundtruth.txt"), 8, numeric=8, quaternion=4), dtype=np.float64)
     gt = gt[np.argsort(gt[:, 0])]
     rgb_t = np.array([float(r[0]) for r in rgb])
     frames = []

@@ -193,7 +193,9 @@ def sensor_depth(depth, cos, rng):
     H, W = d.shape
     yy, xx = np.mgrid[:H, :W]
     for _ in range(rng.integers(0, 4)):
-        cy, cx, ry, rx = rng.uniform(0, H), rng.uniform(0, W), rng.uniform(2, H / 10), rng.uniform(2, W / 10)
+        # (blobs at least 2 pixels across: at the smallest sizes, H / 10 < 2, exactly 2)
+        cy, cx = rng.uniform(0, H), rng.uniform(0, W)
+        ry, rx = rng.uniform(2, max(2, H / 10)), rng.uniform(2, max(2, W / 10))
         valid &= ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 > 1
     valid &= rng.random(d.shape) > 0.01
     return torch.tensor(np.where(valid, noisy, 0.0), dtype=torch.float32)
@@ -222,14 +224,17 @@ def _camera_pair(scene, rng, K, size):
     raise RuntimeError("synthetic: no valid camera pair in 50 tries (a bug in the scene generator)")
 
 
+SPLITS = ("train", "test")
+
+
 class SyntheticPairs(torch.utils.data.Dataset):
     """`scenes` procedurally generated rooms, `pairs_per_scene` RGB-D pairs in each; items
     as gave.data.pairs.make_item returns them. split "train" and "test" draw from
     disjoint seed ranges (held-out scenes)."""
 
     def __init__(self, scenes=64, pairs_per_scene=8, size=128, seed=0, split="train"):
-        if split not in ("train", "test"):
-            raise ValueError(f"SyntheticPairs: split must be 'train' or 'test', got {split!r}")
+        if split not in SPLITS:
+            raise ValueError(f"SyntheticPairs: split must be one of {SPLITS}, got {split!r}")
         if scenes < 1 or pairs_per_scene < 1:
             raise ValueError("SyntheticPairs: scenes and pairs_per_scene must be >= 1")
         self.scenes, self.pairs_per_scene, self.size = scenes, pairs_per_scene, size

@@ -1,0 +1,51 @@
+"""The errors a user can cause and fix (a bad option, file, checkpoint or run folder), and
+how the command lines report them: one line naming the argument or file and what was
+expected, exit status 1, no traceback (--debug, or GAVE_DEBUG=1, shows it)."""
+
+import functools
+import os
+import sys
+
+
+class UserError(Exception):
+    """An expected error of the user's input; its message names the argument or file."""
+
+
+ENV_DEBUG = "GAVE_DEBUG"  # "1": tracebacks of expected errors too; "0" or unset: one line
+
+
+def first_line(e):
+    """An exception's first message line, for a one-line error (its type where it has none)."""
+    lines = str(e).splitlines()
+    return lines[0][:300] if lines else type(e).__name__
+
+
+def debug_wanted(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    return "--debug" in argv or os.environ.get(ENV_DEBUG) == "1"
+
+
+def add_debug_flag(parser):
+    parser.add_argument("--debug", action="store_true", help="show the Python traceback of an error")
+    return parser
+
+
+def reported(prog):
+    """Decorates a command line's main(argv=None): a UserError (or a missing file) is one
+    line on stderr and exit status 1."""
+    def wrap(main):
+        @functools.wraps(main)
+        def run(argv=None):
+            if os.environ.get(ENV_DEBUG, "") not in ("", "0", "1"):
+                print(f"{prog}: error: {ENV_DEBUG}={os.environ[ENV_DEBUG]!r}: expected 1 (show tracebacks) or 0, "
+                      f"or unset", file=sys.stderr)
+                sys.exit(2)
+            try:
+                return main(argv)
+            except (UserError, FileNotFoundError, FileExistsError) as e:
+                if debug_wanted(argv):
+                    raise
+                print(f"{prog}: error: {e}", file=sys.stderr)
+                sys.exit(1)
+        return run
+    return wrap
