@@ -44,22 +44,23 @@ void blend4(const T* const* p, const T* w, int64_t n, T* __restrict__ out) {
   const T w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];
   for (int64_t c = 0; c < n; ++c) out[c] = madd(w3, p3[c], madd(w2, p2[c], madd(w1, p1[c], w0 * p0[c])));
 }
-// The derivative in the guide of the four taps p = {(z0, x0), (z0, x1), (z1, x0), (z1, x1)}:
-// each spatial tap's two depth terms first, so that where both depth taps read one bin
-// (hdrnet's clamp) they cancel exactly and the derivative is an exact zero, as
-// docs/semantics.md says (summed in tap order, they left a rounding residue). Separate
-// products, not fused: a fused d2 * e + round(d0 * a) would keep the rounding of d0 * a.
+// The derivative in the guide of the four taps p = {(z0, x0), (z0, x1), (z1, x0), (z1, x1)}.
+// Where both depth taps read one bin (hdrnet's clamp; same_bin) each spatial tap's two
+// depth terms come first, as separate products, so that they cancel exactly and the
+// derivative is an exact zero, as docs/semantics.md says (a fused d2 * e + round(d0 * a)
+// would keep the rounding of d0 * a; summed in tap order they left a residue). Elsewhere
+// the cheaper fused chain: its terms are the same, so are its infinities and NaNs.
 template <typename T>
-inline T depth_slope(T d0, T a, T d1, T b, T d2, T e, T d3, T f) {
-  return (d0 * a + d2 * e) + (d1 * b + d3 * f);
+inline T depth_slope(bool same_bin, T d0, T a, T d1, T b, T d2, T e, T d3, T f) {
+  return same_bin ? (d0 * a + d2 * e) + (d1 * b + d3 * f) : madd(d3, f, madd(d2, e, madd(d1, b, d0 * a)));
 }
-template <typename T>
+template <bool SAME_BIN, typename T>
 void dblend4(const T* const* p, const T* dw, int64_t n, T* __restrict__ dout) {
   const T *p0 = p[0], *p1 = p[1], *p2 = p[2], *p3 = p[3];
   const T d0 = dw[0], d1 = dw[1], d2 = dw[2], d3 = dw[3];
-  for (int64_t c = 0; c < n; ++c) dout[c] = depth_slope(d0, p0[c], d1, p1[c], d2, p2[c], d3, p3[c]);
+  for (int64_t c = 0; c < n; ++c) dout[c] = depth_slope(SAME_BIN, d0, p0[c], d1, p1[c], d2, p2[c], d3, p3[c]);
 }
-template <typename T>
+template <bool SAME_BIN, typename T>
 void blend4x2(const T* const* p, const T* w, const T* dw, int64_t n, T* __restrict__ out, T* __restrict__ dout) {
   const T *p0 = p[0], *p1 = p[1], *p2 = p[2], *p3 = p[3];
   const T w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];
@@ -67,7 +68,7 @@ void blend4x2(const T* const* p, const T* w, const T* dw, int64_t n, T* __restri
   for (int64_t c = 0; c < n; ++c) {
     const T a = p0[c], b = p1[c], e = p2[c], f = p3[c];
     out[c] = madd(w3, f, madd(w2, e, madd(w1, b, w0 * a)));
-    dout[c] = depth_slope(d0, a, d1, b, d2, e, d3, f);
+    dout[c] = depth_slope(SAME_BIN, d0, a, d1, b, d2, e, d3, f);
   }
 }
 // out[c] = wa * a[c] + wb * b[c].
@@ -261,12 +262,19 @@ void slice_segment(const SliceShape& s, const T* grid_cl_b, const Taps<T>& ty, c
                      rows + (tz.i1 * ncell + t.i0 - xa) * Cg, rows + (tz.i1 * ncell + t.i1 - xa) * Cg};
     const T w[4] = {tz.w0 * t.w0, tz.w0 * t.w1, tz.w1 * t.w0, tz.w1 * t.w1};
     const T dw[4] = {tz.dw0 * t.w0, tz.dw0 * t.w1, tz.dw1 * t.w0, tz.dw1 * t.w1};
-    if (coef && dcoef)
-      blend4x2(p, w, dw, Cg, pix + j * Cg, dpix + j * Cg);
-    else if (coef)
+    // (same_bin a compile-time choice inside the channel loops; direct calls, inlined)
+    if (coef && dcoef) {
+      if (tz.i0 == tz.i1)
+        blend4x2<true>(p, w, dw, Cg, pix + j * Cg, dpix + j * Cg);
+      else
+        blend4x2<false>(p, w, dw, Cg, pix + j * Cg, dpix + j * Cg);
+    } else if (coef) {
       blend4(p, w, Cg, pix + j * Cg);
-    else
-      dblend4(p, dw, Cg, dpix + j * Cg);
+    } else if (tz.i0 == tz.i1) {
+      dblend4<true>(p, dw, Cg, dpix + j * Cg);
+    } else {
+      dblend4<false>(p, dw, Cg, dpix + j * Cg);
+    }
   }
   for (int64_t j = n; j < kTile; ++j)  // padding pixels of a short last segment
     for (int64_t c = 0; c < Cg; ++c) pix[j * Cg + c] = dpix[j * Cg + c] = T(0);
@@ -338,15 +346,30 @@ void backward_pixels_kernel(const SliceShape& s, const T* grid_cl, const T* guid
       store_rows(gin, s.Cin, HW, p0, n, grad_input + b * s.Cin * HW);
     }
     if (grad_guide) {
-      // A sum of one term per coefficient, (its derivative x its output gradient) x its
-      // input, as the other backends form it: an infinite output gradient then meets
-      // each term's sign, not one partial sum's (docs/semantics.md, non-finite values).
+      // The semantics' sum has one term per coefficient, (its derivative x its output
+      // gradient) x its input (docs/semantics.md, non-finite values). Where the segment's
+      // output gradients are all finite, summing each output channel's inputs first and
+      // then weighting by its gradient puts infinities and NaNs where that sum does (a
+      // finite non-zero factor keeps every term's sign; a zero one makes 0 * Inf = NaN
+      // either way) in fewer operations; an infinite output gradient must meet each
+      // term's sign, so such a segment takes the terms one by one.
       std::fill(gguide, gguide + kTile, T(0));
+      bool finite_gout = true;
+      for (int64_t c = 0; c < s.Cout * kTile; ++c) finite_gout &= std::isfinite(gout[c]);
       const T* da = dcoef;
       const T* go = gout;
       for (int64_t g = 0; g < s.groups; ++g) {
         const T* v = in + g * s.kin * kTile;
         for (int64_t k = 0; k < s.kout; ++k, da += s.K * kTile, go += kTile) {
+          if (finite_gout) {
+            if (s.has_offset)
+              row_set(d, da + s.kin * kTile);
+            else
+              row_zero(d);
+            for (int64_t i = 0; i < s.kin; ++i) row_fma(d, da + i * kTile, v + i * kTile);
+            row_fma(gguide, d, go);
+            continue;
+          }
           for (int64_t i = 0; i < s.kin; ++i) {
             row_mul(d, da + i * kTile, go);
             row_fma(gguide, d, v + i * kTile);
