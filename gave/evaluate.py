@@ -230,9 +230,9 @@ def print_text(text):
     print(text.encode(encoding, "replace").decode(encoding))
 
 
-def write(results, out, title):
+def write(results, out, md):
+    """results.md (the tables `md`, as markdown() made them), .json and .csv in `out`."""
     os.makedirs(out, exist_ok=True)
-    md = markdown(results, title)
     with open(os.path.join(out, "results.md"), "w", encoding="utf-8") as f:
         f.write(md)
     with open(os.path.join(out, "results.json"), "w", encoding="utf-8") as f:
@@ -243,7 +243,6 @@ def write(results, out, title):
         w.writerow(["method"] + keys)
         for method, s in results.items():
             w.writerow([method] + [s.get(k, "") for k in keys])
-    return md
 
 
 def _parser():
@@ -321,8 +320,9 @@ def evaluate_and_write(methods, data, device, out, title, seed=0, limit=None, ba
         dataset = Subset(dataset, range(min(limit, len(dataset))))
     require_writable(out)  # before the work: a run must not end in a folder it cannot write
     results = evaluate(methods, dataset, device, batch_size)
-    print_text(markdown(results, title.format(pairs=len(dataset))))  # the tables first, whatever the writing does
-    write(results, out, title.format(pairs=len(dataset)))
+    md = markdown(results, title.format(pairs=len(dataset)))
+    print_text(md)  # the tables first, whatever the writing does
+    write(results, out, md)
     print(f"wrote {out}/results.md, results.json, results.csv", file=sys.stderr)
     return results
 
