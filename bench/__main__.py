@@ -6,6 +6,7 @@
   evaluate  gave.evaluate of one checkpoint on real held-out pairs, stage by stage
   train     gave.train's step on real pairs: samples/s, peak memory, stage by stage
   identity  digests of the op's outputs and gradients, to compare two builds bit for bit
+  bilagrid  bilateral_slice.bilagrid (3DGS bilateral grids) against lib_bilagrid's formula and fused-bilagrid
 
 Each prints Markdown and writes it, with the raw numbers as JSON, under
 bench/results/<machine>/ (the card or the CPU).
@@ -148,6 +149,13 @@ def _parser():
                     help="a train_<device>.json of another checkout on this machine, shown beside this run")
     tr.add_argument("--baseline-label", default="baseline", help="what to call the baseline, e.g. its commit")
     tr.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
+    bgp = sub.add_parser("bilagrid", help="bilateral_slice.bilagrid against lib_bilagrid's formula "
+                                          "(and fused-bilagrid on CUDA)")
+    bgp.add_argument("--device", default="cpu")
+    bgp.add_argument("--quick", action="store_true", help="the 600x600 image and N = 250 only")
+    bgp.add_argument("--warmup", type=whole_number(0), default=2)
+    bgp.add_argument("--repeat", type=whole_number(1), default=5)
+    bgp.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     idn = sub.add_parser("identity", help="digests of the native op's outputs and gradients (bit identity of builds)")
     idn.add_argument("--device", default="cpu")
     idn.add_argument("--out", default=None, metavar="JSON", help="where this build's digests go")
@@ -156,6 +164,30 @@ def _parser():
     idn.add_argument("--labels", default="old,new", help="what to call OLD and NEW in the table")
     idn.add_argument("--markdown", default=None, metavar="MD", help="with --compare: where the table goes")
     return p
+
+
+def run_bilagrid(args):
+    import torch
+
+    from . import bilagrid, system
+
+    device = torch.device(args.device)
+    info = system.describe(device)
+    result = bilagrid.run(device, args.quick, args.warmup, args.repeat,
+                          progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True))
+    result.update(system=info, warmup=args.warmup, repeat=args.repeat)
+    out = args.out or os.path.join(RESULTS, system.machine_slug(info))
+    stem = f"bilagrid_{device.type}"
+    os.makedirs(out, exist_ok=True)
+    bilagrid.plot(result, os.path.join(out, stem + ".png"))
+    markdown = "\n".join([f"# bilateral_slice.bilagrid ({device.type}): 3DGS bilateral grids, one grid and one "
+                           "image, float32", "", system.markdown_header(info), "",
+                           f"Medians of {args.repeat} calls after {args.warmup}; peak: one forward+backward above "
+                           "its inputs. vs formula: the formula's time (memory) over the row's; memory: the "
+                           "row's over the formula's.", "", bilagrid.markdown(result), "",
+                           f"Plot: {stem}.png", ""])
+    print(markdown)
+    _write(out, stem, markdown, result)
 
 
 def run_identity(args):
@@ -430,6 +462,8 @@ def main():
         run_train(args)
     elif args.command == "identity":
         run_identity(args)
+    elif args.command == "bilagrid":
+        run_bilagrid(args)
 
 
 if __name__ == "__main__":

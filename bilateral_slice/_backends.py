@@ -61,8 +61,20 @@ def available_backends(device="cpu", dtype=None):
     return [b for b in AUTO_ORDER if unavailable_reason(b, device, dtype) is None]
 
 
-def resolve_backend(backend, device, dtype=None):
-    """The concrete backend to use; raises BackendUnavailableError with the reason."""
+def bilagrid_unavailable_reason(backend, device, dtype=None):
+    """unavailable_reason for bilagrid_slice, whose native kernels are CPU-only for now."""
+    device = torch.device(device)
+    if backend == "native" and device.type == "cuda":
+        return ("bilagrid_slice has no native CUDA kernels yet (they land once measured on a card; "
+                "docs/bilagrid.md); backend='warp' or 'reference' run on CUDA tensors")
+    if backend == "native" and dtype is not None and dtype not in NATIVE_CPU_DTYPES:
+        return f"the native CPU kernel supports {[str(d) for d in NATIVE_CPU_DTYPES]}, not {dtype}"
+    return unavailable_reason(backend, device, dtype)
+
+
+def resolve_backend(backend, device, dtype=None, unavailable=unavailable_reason):
+    """The concrete backend to use; raises BackendUnavailableError with the reason.
+    `unavailable` is the op's unavailable_reason (bilagrid_unavailable_reason for bilagrid_slice)."""
     if backend == "auto":
         forced = os.environ.get(ENV_BACKEND)
         if forced and forced not in ("auto",) + BACKENDS:
@@ -73,9 +85,9 @@ def resolve_backend(backend, device, dtype=None):
             backend = forced
         else:
             for candidate in AUTO_ORDER:
-                if unavailable_reason(candidate, device, dtype) is None:
+                if unavailable(candidate, device, dtype) is None:
                     return candidate
-    reason = unavailable_reason(backend, device, dtype)
+    reason = unavailable(backend, device, dtype)
     if reason is not None:
         raise BackendUnavailableError(
             f"bilateral_slice: backend {backend!r} is not available on {device}: {reason}"

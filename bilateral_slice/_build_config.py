@@ -15,6 +15,7 @@ CPU_SOURCES = [
     os.path.join(CSRC, "cpu", "kernels_avx512.cpp"),
     os.path.join(CSRC, "cpu", "kernels_avx2.cpp"),
     os.path.join(CSRC, "cpu", "kernels_baseline.cpp"),
+    os.path.join("csrc", "bilagrid", "cpu", "bilagrid_cpu.cpp"),
 ]
 # The torch-facing launcher (needs torch's CUDA headers) and the torch-free kernels.
 CUDA_SOURCES = [

@@ -306,7 +306,7 @@ def _kernel(kernel, dtype):
     key = (kernel.key, dtype)
     if key not in _overloads:
         arrays = {a.label: wp.array(dtype=_DTYPES[dtype], ndim=a.type.ndim)
-                  for a in kernel.adj.args if isinstance(a.type, wp.array)}
+                  for a in kernel.adj.args if isinstance(a.type, wp.array) and a.type.dtype is Any}
         _overloads[key] = wp.overload(kernel, arrays)
     return _overloads[key]
 

@@ -14,6 +14,15 @@ TORCH_LIBRARY(bilateral_slice, m) {
   m.def(
       "backward(Tensor grad_output, Tensor grid, Tensor guide, Tensor input, int groups, "
       "bool has_offset, str mode, bool[3] output_mask) -> (Tensor, Tensor, Tensor)");
+  // bilagrid_slice (docs/semantics.md, "bilagrid_slice"): grids (N, 12, L, GH, GW), rgb
+  // (B, P, 3), xy (B, P, 2) or empty for the pixel centres of a height x width image,
+  // grid_index (B,) int64; its kernels are in csrc/bilagrid/.
+  m.def(
+      "bilagrid_forward(Tensor grids, Tensor rgb, Tensor xy, Tensor grid_index, int height, "
+      "int width) -> Tensor");
+  m.def(
+      "bilagrid_backward(Tensor grad_output, Tensor grids, Tensor rgb, Tensor xy, Tensor grid_index, "
+      "int height, int width, bool[3] output_mask) -> (Tensor, Tensor, Tensor)");
   // Private: the CPU kernels of one instruction set (cpu/bilateral_slice_cpu.cpp), and
   // those this CPU runs with this build, best first; for tests and benchmarks.
   m.def("_cpu_isas() -> str[]");

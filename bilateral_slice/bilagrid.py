@@ -1,0 +1,164 @@
+"""bilateral_slice.bilagrid: a drop-in for lib_bilagrid, the bilateral grids of 3D Gaussian
+splatting (nerfstudio 1.1.5's nerfstudio/model_components/lib_bilagrid.py, gsplat's
+examples/lib_bilagrid.py): the same names and signatures,
+
+    from bilateral_slice.bilagrid import BilateralGrid, slice, total_variation_loss
+
+with the slice fused (the twelve coefficients per pixel are never stored) and its
+gradients deterministic, on the CPU (native kernels), Warp (CPU and CUDA) and the
+reference. Pass xy=None for the pixel centres of (B, H, W, 3) images: the fast path.
+Semantics: docs/semantics.md, "bilagrid_slice"; usage: docs/bilagrid.md.
+"""
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from . import _bilagrid_ops as ops
+from ._backends import bilagrid_unavailable_reason, resolve_backend
+from ._bilagrid_reference import GRAY, bilagrid_slice_reference, coefficients, pixel_centres
+
+__all__ = ["BilateralGrid", "bilagrid_slice", "color_affine_transform", "rgb2gray", "slice",
+           "total_variation_loss"]
+
+
+def rgb2gray(rgb):
+    """BT.601 gray in [-1, 1] from rgb (..., 3) in [0, 1]: (..., 1), as lib_bilagrid's rgb2gray."""
+    weight = torch.tensor([list(GRAY)], dtype=rgb.dtype, device=rgb.device)
+    return (rgb @ weight.T) * 2.0 - 1.0
+
+
+def color_affine_transform(affine_mats, rgb):
+    """affine_mats (..., 3, 4) applied to rgb (..., 3): (..., 3), as lib_bilagrid's."""
+    return torch.matmul(affine_mats[..., :3], rgb.unsqueeze(-1)).squeeze(-1) + affine_mats[..., 3]
+
+
+def total_variation_loss(x):
+    """lib_bilagrid's total variation of x (B, C, ...): per axis from 2 on, the sum of squared
+    neighbour differences over the elements per batch entry, summed, divided by B. Taken on
+    views (no index_select copies)."""
+    tv = 0
+    for i in range(2, x.dim()):
+        n = x.shape[i]
+        d = x.narrow(i, 1, n - 1) - x.narrow(i, 0, n - 1)
+        count = max(float(math.prod(d.shape[1:])), 1.0)
+        tv = tv + d.square().sum() / count
+    return tv / x.shape[0]
+
+
+def bilagrid_slice(grids, rgb, grid_index, xy=None, height=0, width=0, backend="auto"):
+    """The fused op on canonical shapes: grids (N, 12, L, GH, GW), rgb (B, P, 3), grid_index
+    (B,) int64, xy (B, P, 2) or None for the pixel centres of a height x width image
+    (P = height * width). Returns (B, P, 3). backend: "auto", "native", "warp", "reference"."""
+    xy_t = rgb.new_empty(0) if xy is None else xy
+    ops.check_canonical(grids, rgb, xy_t, grid_index, height, width)
+    name = resolve_backend(backend, rgb.device, rgb.dtype, unavailable=bilagrid_unavailable_reason)
+    if name == "reference":
+        return bilagrid_slice_reference(grids, rgb, xy, grid_index, height, width)
+    op = ops.native_forward if name == "native" else ops.warp_forward
+    return op(grids, rgb, xy_t, grid_index, height, width)
+
+
+def _canonical(grids, xy, rgb, grid_idx):
+    """lib_bilagrid's slice arguments as the op's canonical shapes."""
+    if not isinstance(rgb, torch.Tensor) or not 2 <= rgb.dim() <= 4 or rgb.shape[-1] != 3:
+        raise ValueError(f"bilagrid.slice: rgb must be a (..., 3) tensor of 2 to 4 dimensions, got "
+                         f"{tuple(rgb.shape) if isinstance(rgb, torch.Tensor) else type(rgb).__name__}")
+    B = rgb.shape[0]
+    P = rgb[0, ..., 0].numel()
+    if xy is None:
+        if rgb.dim() != 4:
+            raise ValueError(f"bilagrid.slice: xy=None (the pixel centres) needs rgb of shape (B, H, W, 3), got "
+                             f"{tuple(rgb.shape)}")
+        height, width = rgb.shape[1], rgb.shape[2]
+    else:
+        if not isinstance(xy, torch.Tensor) or tuple(xy.shape) != tuple(rgb.shape[:-1]) + (2,):
+            raise ValueError(f"bilagrid.slice: xy must be {tuple(rgb.shape[:-1]) + (2,)} (rgb's shape with 2 "
+                             f"coordinates), got {tuple(xy.shape) if isinstance(xy, torch.Tensor) else xy}")
+        height = width = 0
+        xy = xy.reshape(B, P, 2)
+    idx = torch.as_tensor(grid_idx, device=rgb.device)
+    if idx.dtype.is_floating_point or idx.dtype.is_complex or idx.dtype == torch.bool:
+        raise TypeError(f"bilagrid.slice: grid_idx must hold integers, got {idx.dtype}")
+    if idx.numel() == 1:
+        index = idx.reshape(1).expand(B)
+    elif idx.dim() >= 1 and idx.shape[0] == B:
+        index = idx.reshape(B, -1)[:, 0]  # lib_bilagrid: the first entry of each batch row
+    else:
+        raise ValueError(f"bilagrid.slice: grid_idx must be one index or (B, ...) with B = {B}, got "
+                         f"{tuple(idx.shape)}")
+    index = index.long().contiguous()
+    if B and not (int(index.min()) >= 0 and int(index.max()) < grids.shape[0]):
+        raise IndexError(f"bilagrid.slice: grid_idx must lie in [0, {grids.shape[0]}) (the number of grids), got "
+                         f"values in [{int(index.min())}, {int(index.max())}]")
+    if rgb.dtype != grids.dtype:
+        raise TypeError(f"bilagrid.slice: rgb is {rgb.dtype} but the grids are {grids.dtype}; they must match")
+    return rgb.reshape(B, P, 3), xy, index, height, width
+
+
+def slice(bil_grids, xy, rgb, grid_idx, *, return_affine_mats=False, backend="auto"):  # noqa: A001
+    """lib_bilagrid's slice: the grids of `bil_grids` (a BilateralGrid or an (N, 12, L, H, W)
+    tensor) sliced at `xy` (..., 2) in [0, 1] (None: the pixel centres of rgb (B, H, W, 3))
+    and the gray guide of `rgb` (..., 3), the affine colour transform applied. `grid_idx`
+    (..., 1): batch row b takes grid grid_idx[b, 0, ...], or one index for all.
+
+    Returns {"rgb": (..., 3)}; with return_affine_mats=True also "rgb_affine_mats"
+    (..., 3, 4), stored (which the fused path exists to avoid)."""
+    grids = bil_grids.grids if isinstance(bil_grids, BilateralGrid) else bil_grids
+    if not isinstance(grids, torch.Tensor):
+        raise TypeError(f"bilagrid.slice: bil_grids must be a BilateralGrid or a tensor, got {type(bil_grids).__name__}")
+    shape = rgb.shape
+    c_rgb, c_xy, index, height, width = _canonical(grids, xy, rgb, grid_idx)
+    out = bilagrid_slice(grids, c_rgb, index, c_xy, height, width, backend=backend).reshape(shape)
+    result = {"rgb": out}
+    if return_affine_mats:
+        full_xy = pixel_centres(height, width, c_rgb.shape[0], c_rgb.dtype, c_rgb.device) if c_xy is None else c_xy
+        A = coefficients(grids, c_rgb, full_xy, index)
+        result["rgb_affine_mats"] = A.transpose(1, 2).reshape(*shape[:-1], 3, 4)
+    return result
+
+
+class BilateralGrid(nn.Module):
+    """lib_bilagrid's BilateralGrid: `num` grids of 3x4 affine colour coefficients,
+    .grids an nn.Parameter (num, 12, grid_W, grid_Y, grid_X) initialised to the identity."""
+
+    def __init__(self, num, grid_X=16, grid_Y=16, grid_W=8):
+        super().__init__()
+        for name, value in (("num", num), ("grid_X", grid_X), ("grid_Y", grid_Y), ("grid_W", grid_W)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"BilateralGrid: {name} must be a positive int, got {value!r}")
+        self.grid_width, self.grid_height, self.grid_guidance = grid_X, grid_Y, grid_W
+        identity = torch.tensor([1.0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 1.0, 0])
+        grid = identity.view(1, 12, 1, 1, 1).expand(num, 12, grid_W, grid_Y, grid_X)
+        self.grids = nn.Parameter(grid.contiguous())
+        self.register_buffer("rgb2gray_weight", torch.tensor([list(GRAY)]))
+        self.rgb2gray = lambda rgb: (rgb @ self.rgb2gray_weight.T) * 2.0 - 1.0
+
+    def tv_loss(self):
+        return total_variation_loss(self.grids)
+
+    def forward(self, grid_xy, rgb, idx=None):
+        """lib_bilagrid's forward: the sliced affine matrices (..., 3, 4), stored, through
+        F.grid_sample as theirs (slice() is the fused path)."""
+        ndims = grid_xy.dim()
+        if rgb.dim() != ndims:
+            raise ValueError(f"BilateralGrid: grid_xy {tuple(grid_xy.shape)} and rgb {tuple(rgb.shape)} must have "
+                             "the same number of dimensions")
+        if 1 < ndims < 5:
+            if idx is None:
+                raise ValueError("BilateralGrid: idx is needed for inputs of 2 to 4 dimensions")
+            for _ in range(5 - ndims):
+                grid_xy, rgb = grid_xy.unsqueeze(1), rgb.unsqueeze(1)
+        elif ndims != 5:
+            raise ValueError("BilateralGrid: slicing takes 2-D to 5-D inputs")
+        grids = self.grids if idx is None else self.grids[idx]
+        xyz = torch.cat([(grid_xy - 0.5) * 2, self.rgb2gray(rgb)], dim=-1)
+        mats = F.grid_sample(grids, xyz, mode="bilinear", align_corners=True, padding_mode="border")
+        mats = mats.permute(0, 2, 3, 4, 1)
+        mats = mats.reshape(*mats.shape[:-1], 3, 4)
+        for _ in range(5 - ndims):
+            mats = mats.squeeze(1)
+        return mats
+
