@@ -82,7 +82,7 @@ def corner(k: int, ix0: int, ix1: int, iy0: int, iy1: int, iz0: int, iz1: int, G
 
 
 @wp.kernel
-def forward_kernel(grids: wp.array(dtype=Any, ndim=3), slot: wp.array(dtype=wp.int32),
+def bilagrid_forward_kernel(grids: wp.array(dtype=Any, ndim=3), slot: wp.array(dtype=wp.int32),
                    rgb: wp.array(dtype=Any, ndim=3), xy: wp.array(dtype=Any, ndim=3),
                    out: wp.array(dtype=Any, ndim=3), centres: int, H: int, W: int, L: int, GH: int, GW: int):
     b, p = wp.tid()
@@ -115,7 +115,7 @@ def forward_kernel(grids: wp.array(dtype=Any, ndim=3), slot: wp.array(dtype=wp.i
 
 
 @wp.kernel
-def backward_pixels_kernel(grids: wp.array(dtype=Any, ndim=3), slot: wp.array(dtype=wp.int32),
+def bilagrid_backward_pixels_kernel(grids: wp.array(dtype=Any, ndim=3), slot: wp.array(dtype=wp.int32),
                            rgb: wp.array(dtype=Any, ndim=3), xy: wp.array(dtype=Any, ndim=3),
                            gout: wp.array(dtype=Any, ndim=3), grad_rgb: wp.array(dtype=Any, ndim=3),
                            grad_xy: wp.array(dtype=Any, ndim=3), centres: int, H: int, W: int, L: int,
@@ -178,7 +178,7 @@ def backward_pixels_kernel(grids: wp.array(dtype=Any, ndim=3), slot: wp.array(dt
 
 
 @wp.kernel
-def backward_grid_kernel(slot: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32),
+def bilagrid_backward_grid_kernel(slot: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32),
                          items: wp.array(dtype=wp.int32, ndim=2), rgb: wp.array(dtype=Any, ndim=3),
                          xy: wp.array(dtype=Any, ndim=3), gout: wp.array(dtype=Any, ndim=3),
                          buffers: wp.array(dtype=Any, ndim=3), centres: int, H: int, W: int, L: int, GH: int,
@@ -209,7 +209,7 @@ def backward_grid_kernel(slot: wp.array(dtype=wp.int32), order: wp.array(dtype=w
 
 
 @wp.kernel
-def reduce_kernel(buffers: wp.array(dtype=Any, ndim=3), first_item: wp.array(dtype=wp.int32),
+def bilagrid_reduce_kernel(buffers: wp.array(dtype=Any, ndim=3), first_item: wp.array(dtype=wp.int32),
                   grad: wp.array(dtype=Any, ndim=3)):
     s, cell, c = wp.tid()
     v0 = buffers[0, cell, c]
@@ -262,7 +262,7 @@ def forward(grids, rgb, xy, grid_index, height, width):
     used, slot, *_ = _slots(grid_index)
     rgb_c, xy_c = _canonical(rgb, xy)
     N, _, L, GH, GW = grids.shape
-    common._launch(forward_kernel, (B, P), rgb.device, rgb.dtype,
+    common._launch(bilagrid_forward_kernel, (B, P), rgb.device, rgb.dtype,
                    [common._wp(_gridT(grids, used)), wp.from_torch(slot.int()), common._wp(rgb_c),
                     common._wp(xy_c), common._wp(out), int(xy.numel() == 0), height, width, L, GH, GW])
     return out
@@ -289,18 +289,18 @@ def backward(gout, grids, rgb, xy, grid_index, height, width, output_mask):
                           common._wp(go), common._wp(grad_rgb if need_rgb else rgb_c),
                           common._wp(grad_xy if need_xy else xy_c), centres, height, width, L, GH, GW,
                           int(need_rgb), int(need_xy)]
-        common._launch(backward_pixels_kernel, (B, P), device, dtype, _launch_pixels)
+        common._launch(bilagrid_backward_pixels_kernel, (B, P), device, dtype, _launch_pixels)
     if need_grids:
         items, first = _items(counts, starts, P)
         cells = L * GH * GW
         buffers = rgb.new_zeros(len(items), cells, 12)
         table = torch.tensor(items, dtype=torch.int32, device=device)
-        common._launch(backward_grid_kernel, (len(items),), device, dtype,
+        common._launch(bilagrid_backward_grid_kernel, (len(items),), device, dtype,
                        [ws, wp.from_torch(order.int()), wp.from_torch(table), common._wp(rgb_c),
                         common._wp(xy_c), common._wp(go), common._wp(buffers), centres, height, width, L, GH,
                         GW, P])
         gradT = rgb.new_empty(used.numel(), cells, 12)
-        common._launch(reduce_kernel, (used.numel(), cells, 12), device, dtype,
+        common._launch(bilagrid_reduce_kernel, (used.numel(), cells, 12), device, dtype,
                        [common._wp(buffers), wp.from_torch(torch.tensor(first, dtype=torch.int32, device=device)),
                         common._wp(gradT)])
         grad_grids.index_copy_(0, used, gradT.view(used.numel(), L, GH, GW, 12).permute(0, 4, 1, 2, 3))

@@ -303,7 +303,7 @@ _overloads = {}
 def _kernel(kernel, dtype):
     """The kernel's overload for one dtype, resolved once: a launch of a generic kernel
     would infer it from the arguments on every call, a large part of Warp's host time."""
-    key = (kernel.key, dtype)
+    key = (kernel.module.name, kernel.key, dtype)  # kernels of two modules may share a name
     if key not in _overloads:
         arrays = {a.label: wp.array(dtype=_DTYPES[dtype], ndim=a.type.ndim)
                   for a in kernel.adj.args if isinstance(a.type, wp.array) and a.type.dtype is Any}

@@ -377,3 +377,35 @@ def test_fit_recovers_the_reference_as_the_grid_sample_version():
                                           i[:, 0]).reshape(x.shape), images, reference)
     assert ours > before + 10, (before, ours)
     assert abs(ours - theirs) < 0.1, (ours, theirs)
+
+
+@pytest.mark.parametrize("backend", FUSED)
+@pytest.mark.parametrize("explicit", [False, True])
+def test_opcheck(backend, explicit):
+    ops = bg.ops
+    fwd, bwd = ((ops.native_forward, ops.native_backward) if backend == "native"
+                else (ops.warp_forward, ops.warp_backward))
+    grids, xy, rgb, index = make(dict(N=2, L=3, GH=3, GW=4, B=2, H=3, W=4, xy="inside", several=True, seed=11))
+    xy_c = xy.reshape(2, -1, 2) if explicit else rgb.new_empty(0)
+    args = (grids.requires_grad_(), rgb.reshape(2, -1, 3).requires_grad_(), xy_c.requires_grad_(explicit),
+            index[:, 0].contiguous(), 0 if explicit else 3, 0 if explicit else 4)
+    torch.library.opcheck(fwd, args)
+    gout = torch.randn(2, 12, 3, dtype=torch.float64)
+    plain = [a.detach() for a in args[:3]]
+    torch.library.opcheck(bwd, (gout, *plain, *args[3:], [True, True, explicit]),
+                          test_utils=("test_schema", "test_faketensor"))
+
+
+@pytest.mark.parametrize("backend", [p for p in FUSED if p.values[0] == "warp"])
+def test_warp_kernels_of_both_ops_in_one_process(backend):
+    # Both ops' Warp kernels are resolved per dtype once and cached: a kernel of one op must
+    # never be taken for the other's of the same name, whichever runs first.
+    from bilateral_slice import bilateral_slice_apply
+
+    grids, xy, rgb, index = make(dict(N=1, L=3, GH=3, GW=4, B=1, H=5, W=6, xy="none", several=False, seed=12))
+    for _ in range(2):
+        g = torch.rand(1, 12, 3, 4, 4, dtype=torch.float64)
+        bilateral_slice_apply(g, torch.rand(1, 5, 6, dtype=torch.float64), torch.rand(1, 3, 5, 6, dtype=torch.float64),
+                              1, True, "hdrnet", "warp")
+        got = bg.slice(grids, None, rgb, index, backend=backend)["rgb"]
+        torch.testing.assert_close(got, bg.slice(grids, None, rgb, index, backend="reference")["rgb"])
