@@ -157,3 +157,41 @@ def test_channel_last_grid_view_at_an_odd_offset(backend, device):
     want = torch.autograd.grad(ref, args, gout)
     for a, r in zip(got, want):
         torch.testing.assert_close(a, r, rtol=1e-4, atol=1e-4)
+
+
+# The launch plan's tuning choices (cuda::LaunchOptions) through the private ops: the
+# defaults are the production path bit for bit; every other choice still computes the
+# contract (each a different kernel: per-pixel or row-blending, staged or not, with or
+# without the asynchronous copies, 2 or 3 blocks per SM); a bad value is an error.
+TUNINGS = [(64, 1, True, 2), (0, 1, True, 2), (64, 0, True, 2), (64, 2, False, 2), (227, 1, True, 3)]
+
+
+@pytest.mark.parametrize("backend, device", CUDA_NATIVE)
+@pytest.mark.parametrize("kin, off, mode", [(4, False, "llt"), (3, True, "hdrnet"), (5, True, "llt")])
+@pytest.mark.parametrize("tuning", TUNINGS)
+def test_tuned_private_ops(backend, device, kin, off, mode, tuning):
+    groups = 2
+    grid, guide, inp = _inputs(2, groups * kin, 4, groups, off, 3, 8, 8, 67, 45)
+    gout = torch.randn(2, 4, 67, 45, device="cuda", generator=torch.Generator(device="cuda").manual_seed(1))
+    ops = torch.ops.bilateral_slice
+    out = ops._forward_cuda_tuned(grid, guide, inp, groups, off, mode, *tuning)
+    grads = ops._backward_cuda_tuned(gout, grid, guide, inp, groups, off, mode, [True] * 3, *tuning)
+    if tuning == TUNINGS[0]:
+        assert torch.equal(out, ops.forward(grid, guide, inp, groups, off, mode))
+        for a, b in zip(grads, ops.backward(gout, grid, guide, inp, groups, off, mode, [True] * 3)):
+            assert torch.equal(a, b)
+    leaves = [t.double().requires_grad_() for t in (grid, guide, inp)]
+    ref = bilateral_slice_apply_reference(*leaves, groups, off, mode)
+    ref_grads = torch.autograd.grad(ref, leaves, gout.double())
+    torch.testing.assert_close(out.double(), ref, rtol=1e-4, atol=1e-4)
+    for a, b in zip(grads, ref_grads):
+        torch.testing.assert_close(a.double(), b, rtol=1e-3, atol=1e-3)
+
+
+@pytest.mark.parametrize("backend, device", CUDA_NATIVE)
+@pytest.mark.parametrize("bad, match", [((-1, 1, True, 2), "stage_kb"), ((64, 3, True, 2), "row_blend"),
+                                        ((64, 1, True, 4), "grid_blocks_per_sm")])
+def test_tuned_private_ops_check_their_options(backend, device, bad, match):
+    grid, guide, inp = _inputs(1, 4, 4, 1, False, 3, 4, 4, 16, 16)
+    with pytest.raises(ValueError, match=match):
+        torch.ops.bilateral_slice._forward_cuda_tuned(grid, guide, inp, 1, False, "llt", *bad)

@@ -82,12 +82,13 @@ CASES = {
 }
 ROW_BLENDING = {"llt-256-channels", "hdrnet-few-channels", "rows-two-coefficients-short-chunk",
                 "rows-eight-coefficients"}
-# The pixel kernels' choices, by BILATERAL_SLICE_ROW_BLEND: "per-pixel" = without row
-# blending (0), "rows" = rows blended and each group's values prefetched with asynchronous
-# copies (1, the default), "rows-no-prefetch" = without the copies (2), and there the grid
-# gradient without its asynchronous copies too (BILATERAL_SLICE_GRID_PREFETCH=0).
-ROW_MODES = {"per-pixel": {"BILATERAL_SLICE_ROW_BLEND": "0"}, "rows": {"BILATERAL_SLICE_ROW_BLEND": "1"},
-             "rows-no-prefetch": {"BILATERAL_SLICE_ROW_BLEND": "2", "BILATERAL_SLICE_GRID_PREFETCH": "0"}}
+# The pixel kernels' choices, by LaunchOptions::row_blend (the harness reads it from
+# HARNESS_ROW_BLEND): "per-pixel" = without row blending (0), "rows" = rows blended and
+# each group's values prefetched with asynchronous copies (1, the default),
+# "rows-no-prefetch" = without the copies (2), and there the grid gradient without its
+# asynchronous copies too (grid_prefetch false: HARNESS_GRID_PREFETCH=0).
+ROW_MODES = {"per-pixel": {"HARNESS_ROW_BLEND": "0"}, "rows": {"HARNESS_ROW_BLEND": "1"},
+             "rows-no-prefetch": {"HARNESS_ROW_BLEND": "2", "HARNESS_GRID_PREFETCH": "0"}}
 
 
 def _run(harness, workdir, case, env_vars):
@@ -132,7 +133,7 @@ def test_grid_gradient_without_prefetch_gives_the_same_bits(harness, tmp_path, n
     # sums in the same order as with them. (The row-blending shapes check this below.)
     case = dict(CASES[name], guide_range=(-0.2, 1.2), seed=len(name))
     _, prefetched = _run(harness, tmp_path / "prefetch", case, {})
-    _, loaded = _run(harness, tmp_path / "loads", case, {"BILATERAL_SLICE_GRID_PREFETCH": "0"})
+    _, loaded = _run(harness, tmp_path / "loads", case, {"HARNESS_GRID_PREFETCH": "0"})
     np.testing.assert_array_equal(prefetched["grad_grid"], loaded["grad_grid"])
     assert not np.isnan(loaded["grad_grid"]).any()
 

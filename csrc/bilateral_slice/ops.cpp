@@ -23,6 +23,16 @@ TORCH_LIBRARY(bilateral_slice, m) {
   m.def(
       "bilagrid_backward(Tensor grad_output, Tensor grids, Tensor rgb, Tensor xy, Tensor grid_index, "
       "int height, int width, bool[3] output_mask) -> (Tensor, Tensor, Tensor)");
+  // Private: the CUDA kernels with the launch plan's tuning choices (cuda::LaunchOptions in
+  // cuda/bilateral_slice_kernels.cuh; the defaults 64, 1, True, 2 are the production path),
+  // for benchmarks (bench/README.md).
+  m.def(
+      "_forward_cuda_tuned(Tensor grid, Tensor guide, Tensor input, int groups, bool has_offset, "
+      "str mode, int stage_kb, int row_blend, bool grid_prefetch, int grid_blocks_per_sm) -> Tensor");
+  m.def(
+      "_backward_cuda_tuned(Tensor grad_output, Tensor grid, Tensor guide, Tensor input, int groups, "
+      "bool has_offset, str mode, bool[3] output_mask, int stage_kb, int row_blend, bool grid_prefetch, "
+      "int grid_blocks_per_sm) -> (Tensor, Tensor, Tensor)");
   // Private: the CPU kernels of one instruction set (cpu/bilateral_slice_cpu.cpp), and
   // those this CPU runs with this build, best first; for tests and benchmarks.
   m.def("_cpu_isas() -> str[]");

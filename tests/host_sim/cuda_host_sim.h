@@ -89,8 +89,33 @@ inline int min(int a, int b) { return a < b ? a : b; }
 
 // kernel<<<grid, block, smem, stream>>>(args...) becomes sim_launch(kernel, grid, block,
 // smem, stream, args...).
+#ifdef SIM_RECORD_LAUNCHES
+#include <cxxabi.h>
+#include <dlfcn.h>
+// Record mode (host_sim/launches.cpp): print the launch, named by the kernel's symbol
+// (the harness is linked with -rdynamic, the kernel file's anonymous namespace made a
+// named one), and do not run it.
+template <typename F>
+void sim_print_launch(F kernel, dim3 grid, dim3 block, size_t smem) {
+  Dl_info info{};
+  const char* name = "?";
+  char* demangled = nullptr;
+  if (dladdr(reinterpret_cast<void*>(kernel), &info) && info.dli_sname) {
+    int status = 0;
+    demangled = abi::__cxa_demangle(info.dli_sname, nullptr, nullptr, &status);
+    name = status == 0 && demangled ? demangled : info.dli_sname;
+  }
+  std::printf("%s | %u %u %u | %u %u %u | %zu\n", name, grid.x, grid.y, grid.z, block.x, block.y, block.z, smem);
+  std::free(demangled);
+}
+#endif
+
 template <typename F, typename... Args>
 void sim_launch(F kernel, dim3 grid, dim3 block, size_t smem, cudaStream_t, Args... args) {
+#ifdef SIM_RECORD_LAUNCHES
+  sim_print_launch(kernel, grid, block, smem);
+  return;
+#endif
   if (smem > sizeof(sim_shared_memory)) {
     std::fprintf(stderr, "sim_launch: %zu bytes of shared memory asked, more than a GPU has\n", smem);
     std::abort();

@@ -24,8 +24,18 @@ static void save(const char* name, const std::vector<double>& v) {
   std::fclose(f);
 }
 
+// The launch options (cuda::LaunchOptions) from the harness's environment, set by the
+// test: HARNESS_ROW_BLEND, HARNESS_GRID_PREFETCH; unset: the defaults.
+static cuda::LaunchOptions options() {
+  cuda::LaunchOptions opt;
+  if (const char* v = std::getenv("HARNESS_ROW_BLEND")) opt.row_blend = std::atoi(v);
+  if (const char* v = std::getenv("HARNESS_GRID_PREFETCH")) opt.grid_prefetch = std::atoi(v) != 0;
+  return opt;
+}
+
 int main(int argc, char** argv) {
   if (argc != 14) return 2;
+  const cuda::LaunchOptions opt = options();
   SliceShape s;
   int64_t* fields[] = {&s.B, &s.Cg, &s.GD, &s.GH, &s.GW, &s.H, &s.W, &s.Cin, &s.groups, &s.kin, &s.kout};
   for (int i = 0; i < 11; ++i) *fields[i] = std::atoll(argv[1 + i]);
@@ -41,11 +51,11 @@ int main(int argc, char** argv) {
       grad_guide(pixels, nan), grad_grid(cells, nan);
   std::vector<double> work(cuda::backward_grid_workspace<double>(s), nan);
   int err = cuda::channel_last_grid(s, grid.data(), grid_cl.data(), nullptr);
-  err |= cuda::forward(s, grid_cl.data(), guide.data(), input.data(), out.data(), nullptr);
+  err |= cuda::forward(s, grid_cl.data(), guide.data(), input.data(), out.data(), nullptr, opt);
   err |= cuda::backward_pixels(s, grid_cl.data(), guide.data(), input.data(), grad_out.data(),
-                               grad_input.data(), grad_guide.data(), nullptr);
+                               grad_input.data(), grad_guide.data(), nullptr, opt);
   err |= cuda::backward_grid<double, double>(s, guide.data(), input.data(), grad_out.data(), work.data(),
-                                             grad_grid.data(), nullptr);
+                                             grad_grid.data(), nullptr, opt);
   save("out", out);
   save("grad_input", grad_input);
   save("grad_guide", grad_guide);

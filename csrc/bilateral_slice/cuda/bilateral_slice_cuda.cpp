@@ -49,8 +49,26 @@ at::Tensor channel_last_grid_cuda(const at::Tensor& grid, const SliceShape& s, c
   return grid_cl;
 }
 
-at::Tensor forward_cuda(const at::Tensor& grid, const at::Tensor& guide, const at::Tensor& input,
-                        int64_t groups, bool has_offset, const std::string& mode) {
+// The private ops' tuning choices (cuda::LaunchOptions), checked at the boundary.
+cuda::LaunchOptions launch_options(int64_t stage_kb, int64_t row_blend, bool grid_prefetch,
+                                   int64_t grid_blocks_per_sm) {
+  TORCH_CHECK_VALUE(stage_kb >= 0 && stage_kb <= 227,
+                    "bilateral_slice: stage_kb must be in [0, 227] (KB of shared memory), got ", stage_kb);
+  TORCH_CHECK_VALUE(row_blend >= 0 && row_blend <= 2, "bilateral_slice: row_blend must be 0, 1 or 2, got ",
+                    row_blend);
+  TORCH_CHECK_VALUE(grid_blocks_per_sm == 2 || grid_blocks_per_sm == 3,
+                    "bilateral_slice: grid_blocks_per_sm must be 2 or 3, got ", grid_blocks_per_sm);
+  cuda::LaunchOptions opt;
+  opt.stage_kb = stage_kb;
+  opt.row_blend = static_cast<int>(row_blend);
+  opt.grid_prefetch = grid_prefetch;
+  opt.grid_blocks_per_sm = static_cast<int>(grid_blocks_per_sm);
+  return opt;
+}
+
+at::Tensor forward_with(const at::Tensor& grid, const at::Tensor& guide, const at::Tensor& input,
+                        int64_t groups, bool has_offset, const std::string& mode,
+                        const cuda::LaunchOptions& opt) {
   const SliceShape s = make_shape(grid, guide, input, groups, has_offset, mode);
   const c10::cuda::CUDAGuard guard(input.device());
   auto out = at::empty({s.B, s.Cout, s.H, s.W}, input.options());
@@ -61,14 +79,15 @@ at::Tensor forward_cuda(const at::Tensor& grid, const at::Tensor& guide, const a
                                   "bilateral_slice_forward_cuda", [&] {
     const auto grid_cl = channel_last_grid_cuda<scalar_t>(grid, s, stream);
     C10_CUDA_CHECK(cuda::forward(s, ptr<scalar_t>(grid_cl), ptr<scalar_t>(guide_c),
-                                 ptr<scalar_t>(input_c), mutable_ptr<scalar_t>(out), stream));
+                                 ptr<scalar_t>(input_c), mutable_ptr<scalar_t>(out), stream, opt));
   });
   return out;
 }
 
-Grads backward_cuda(const at::Tensor& grad_output, const at::Tensor& grid, const at::Tensor& guide,
+Grads backward_with(const at::Tensor& grad_output, const at::Tensor& grid, const at::Tensor& guide,
                     const at::Tensor& input, int64_t groups, bool has_offset,
-                    const std::string& mode, std::array<bool, 3> output_mask) {
+                    const std::string& mode, std::array<bool, 3> output_mask,
+                    const cuda::LaunchOptions& opt) {
   const SliceShape s = make_shape(grid, guide, input, groups, has_offset, mode);
   check_grad_output(grad_output, input, s);
   const c10::cuda::CUDAGuard guard(input.device());
@@ -86,7 +105,7 @@ Grads backward_cuda(const at::Tensor& grad_output, const at::Tensor& grid, const
       C10_CUDA_CHECK(cuda::backward_pixels(
           s, ptr<scalar_t>(grid_cl), ptr<scalar_t>(guide_c), ptr<scalar_t>(input_c),
           ptr<scalar_t>(gout_c), mutable_ptr<scalar_t>(grad_input),
-          mutable_ptr<scalar_t>(grad_guide), stream));
+          mutable_ptr<scalar_t>(grad_guide), stream, opt));
     }
     if (output_mask[0]) {
       using kernel_t = typename KernelType<scalar_t>::type;
@@ -95,10 +114,37 @@ Grads backward_cuda(const at::Tensor& grad_output, const at::Tensor& grid, const
       auto work = at::empty({cuda::backward_grid_workspace<acc_t>(s)}, input.options().dtype(acc_dtype));
       C10_CUDA_CHECK((cuda::backward_grid<kernel_t, acc_t>(
           s, ptr<scalar_t>(guide_c), ptr<scalar_t>(input_c), ptr<scalar_t>(gout_c),
-          work.mutable_data_ptr<acc_t>(), mutable_ptr<scalar_t>(grad_grid), stream)));
+          work.mutable_data_ptr<acc_t>(), mutable_ptr<scalar_t>(grad_grid), stream, opt)));
     }
   });
   return {grad_grid, grad_guide, grad_input};
+}
+
+at::Tensor forward_cuda(const at::Tensor& grid, const at::Tensor& guide, const at::Tensor& input,
+                        int64_t groups, bool has_offset, const std::string& mode) {
+  return forward_with(grid, guide, input, groups, has_offset, mode, cuda::LaunchOptions());
+}
+
+Grads backward_cuda(const at::Tensor& grad_output, const at::Tensor& grid, const at::Tensor& guide,
+                    const at::Tensor& input, int64_t groups, bool has_offset,
+                    const std::string& mode, std::array<bool, 3> output_mask) {
+  return backward_with(grad_output, grid, guide, input, groups, has_offset, mode, output_mask,
+                       cuda::LaunchOptions());
+}
+
+at::Tensor forward_tuned(const at::Tensor& grid, const at::Tensor& guide, const at::Tensor& input, int64_t groups,
+                         bool has_offset, const std::string& mode, int64_t stage_kb, int64_t row_blend,
+                         bool grid_prefetch, int64_t grid_blocks_per_sm) {
+  return forward_with(grid, guide, input, groups, has_offset, mode,
+                      launch_options(stage_kb, row_blend, grid_prefetch, grid_blocks_per_sm));
+}
+
+Grads backward_tuned(const at::Tensor& grad_output, const at::Tensor& grid, const at::Tensor& guide,
+                     const at::Tensor& input, int64_t groups, bool has_offset, const std::string& mode,
+                     std::array<bool, 3> output_mask, int64_t stage_kb, int64_t row_blend, bool grid_prefetch,
+                     int64_t grid_blocks_per_sm) {
+  return backward_with(grad_output, grid, guide, input, groups, has_offset, mode, output_mask,
+                       launch_options(stage_kb, row_blend, grid_prefetch, grid_blocks_per_sm));
 }
 
 }  // namespace
@@ -106,6 +152,8 @@ Grads backward_cuda(const at::Tensor& grad_output, const at::Tensor& grid, const
 TORCH_LIBRARY_IMPL(bilateral_slice, CUDA, m) {
   m.impl("forward", &forward_cuda);
   m.impl("backward", &backward_cuda);
+  m.impl("_forward_cuda_tuned", &forward_tuned);
+  m.impl("_backward_cuda_tuned", &backward_tuned);
 }
 
 }  // namespace bilateral_slice

@@ -32,7 +32,6 @@
 
 #include <algorithm>
 #include <cstdint>
-#include <cstdlib>
 #include <type_traits>
 
 #include "bilateral_slice_kernels.cuh"
@@ -182,17 +181,6 @@ dim3 pixel_blocks(const SliceShape& s) {
 // Shared-memory staging of a block's grid window: most cells a 32x8 pixel block can
 // touch, and whether that fits the budget (else the kernels read global memory).
 constexpr int kCellPad = 4;
-constexpr size_t kStageBudget = 64 * 1024;
-
-// BILATERAL_SLICE_STAGE_KB overrides the budget: a tuning knob for bench.kernels (0
-// turns staging off; the device's per-block limit, 227 KB on Hopper, is the most).
-size_t stage_budget() {
-  static const size_t budget = [] {
-    const char* v = std::getenv("BILATERAL_SLICE_STAGE_KB");
-    return v ? static_cast<size_t>(std::strtoul(v, nullptr, 10)) * 1024 : kStageBudget;
-  }();
-  return budget;
-}
 
 struct Staging {
   int64_t ny, nx;  // window cells (upper bounds over all blocks)
@@ -216,10 +204,13 @@ int64_t widest_window(int64_t tile, int64_t size, int64_t cells) {
   return widest;
 }
 
+// The staging budget (LaunchOptions::stage_kb; 0 turns staging off).
+size_t stage_budget(const LaunchOptions& opt) { return static_cast<size_t>(opt.stage_kb) * 1024; }
+
 template <typename A>
-Staging staging_for(const SliceShape& s, size_t elem) {
+Staging staging_for(const SliceShape& s, size_t elem, const LaunchOptions& opt) {
   Staging st{widest_window<A>(kTileY, s.H, s.GH), widest_window<A>(kTileX, s.W, s.GW), true};
-  st.enabled = st.bytes(s, elem) <= stage_budget();
+  st.enabled = st.bytes(s, elem) <= stage_budget(opt);
   return st;
 }
 
@@ -499,18 +490,6 @@ constexpr int kRowStride = kRowChunk + 4;  // a quarter-warp's different cells o
 // memory traffic is in flight than one group's loads. Each lane copies its own pixel's
 // values and reads them back itself: no barrier, only the wait on its own copies.
 constexpr int kPrefetch = 4;
-
-// BILATERAL_SLICE_ROW_BLEND: 0 = never blend rows (the kernels above), 1 = blend rows and
-// prefetch (where the dtype allows 4- or 8-byte asynchronous copies), 2 = blend rows
-// without prefetching; a tuning knob for bench.kernels.
-int row_blend_mode() {
-  static const int mode = [] {
-    const char* v = std::getenv("BILATERAL_SLICE_ROW_BLEND");
-    const long m = v ? std::strtol(v, nullptr, 10) : 1;
-    return m == 0 || m == 2 ? static_cast<int>(m) : 1;
-  }();
-  return mode;
-}
 
 // Row blending pays where building a row's buffer (3 loads or stores per cell and
 // channel, shared by the row's 32 pixels) costs less than the 4 taps it saves a pixel.
@@ -947,18 +926,6 @@ struct GridGradWorkspace {
   }
 };
 
-// BILATERAL_SLICE_GRID_PREFETCH: 1 (default) = the grid gradient stages each round's
-// values with asynchronous copies while it sums the previous round (float and double);
-// 0 = it loads them when the round begins, as half and bfloat16 always do (converted on
-// the way). A tuning knob for bench.kernels.
-int grid_prefetch_mode() {
-  static const int mode = [] {
-    const char* v = std::getenv("BILATERAL_SLICE_GRID_PREFETCH");
-    return v && std::strtol(v, nullptr, 10) == 0 ? 0 : 1;
-  }();
-  return mode;
-}
-
 // One round of a grid-gradient block: pixels [base, base + min(P, n - base)) of the n
 // whose lower taps are cell (gy, gx) (row-major from pixel row ya), for the depth bins from
 // z_begin. `valid` is false past the block's last round.
@@ -1161,7 +1128,7 @@ __device__ __forceinline__ void stage_values(const GridStage<A>& st, int count, 
 // written once, no read-modify-write and no atomics, into side 0 (cell gx) and side 1
 // (cell gx+1) of the workspace; the carry past the segment's last row goes to its spill
 // row. The pixels come in rounds of up to P staged in shared memory (whole pixel rows
-// where they fit). ASYNC (see grid_prefetch_mode):
+// where they fit). ASYNC (LaunchOptions::grid_prefetch):
 // two staging buffers, round r + 1's values copied asynchronously while round r is summed;
 // else one buffer, loaded when its round begins. The sums' order is the same either way.
 //
@@ -1419,27 +1386,19 @@ __global__ void __launch_bounds__(kTileX * kTileY)
     if (c0 + k < C && r0 + threadIdx.x < R) out[(c0 + k) * R + r0 + threadIdx.x] = tile[threadIdx.x][k];
 }
 
-// BILATERAL_SLICE_GRID_BLOCKS_PER_SM picks the grid-gradient kernel's register budget (2 or
-// 3 resident blocks per SM, default 2): a tuning knob for bench.kernels.
-int grid_blocks_per_sm() {
-  static const int blocks = [] {
-    const char* v = std::getenv("BILATERAL_SLICE_GRID_BLOCKS_PER_SM");
-    return v && std::strtol(v, nullptr, 10) == 3 ? 3 : 2;
-  }();
-  return blocks;
-}
-
 template <typename T, typename A, int ZC>
 cudaError_t launch_backward_grid(const SliceShape& s, const GridGradLayout& l, const GridGradSplit& sp,
                                  const T* guide, const T* input, const T* grad_out, A* work,
-                                 T* grad_grid, cudaStream_t stream) {
-  auto kernel = grid_blocks_per_sm() == 2 ? backward_grid_kernel<T, A, ZC, 2, false>
-                                          : backward_grid_kernel<T, A, ZC, 3, false>;
+                                 T* grad_grid, cudaStream_t stream, const LaunchOptions& opt) {
+  // The register budget (2 or 3 resident blocks per SM), and the asynchronous copies of
+  // each round's values while the previous one is summed (float and double; half and
+  // bfloat16 convert on the way and load them when the round begins).
+  const bool two = opt.grid_blocks_per_sm != 3;
+  auto kernel = two ? backward_grid_kernel<T, A, ZC, 2, false> : backward_grid_kernel<T, A, ZC, 3, false>;
   bool async = false;
   if constexpr (std::is_same_v<T, A>) {
-    if ((async = grid_prefetch_mode() == 1))
-      kernel = grid_blocks_per_sm() == 2 ? backward_grid_kernel<T, A, ZC, 2, true>
-                                         : backward_grid_kernel<T, A, ZC, 3, true>;
+    if ((async = opt.grid_prefetch))
+      kernel = two ? backward_grid_kernel<T, A, ZC, 2, true> : backward_grid_kernel<T, A, ZC, 3, true>;
   }
   const size_t smem = grid_grad_smem(l, sp, sizeof(A), async ? 2 : 1);
   cudaError_t e;
@@ -1478,22 +1437,25 @@ bool has_fixed_kernel(const SliceShape& s) {
   return fixed_group_kernel(s, false, [](auto, auto) { return true; });
 }
 
-// Whether the pixel kernels blend rows for this shape (see row_blend_mode), whether they
-// prefetch, and the shared memory they then take (per_group: values prefetched a group).
+// Whether the pixel kernels blend rows for this shape (LaunchOptions::row_blend: 0 never,
+// 1 rows and prefetch where the dtype allows 4- or 8-byte asynchronous copies, 2 rows
+// without prefetching), whether they prefetch, and the shared memory they then take
+// (per_group: values prefetched a group).
 struct RowPlan {
   bool enabled, prefetch;
   size_t smem;
 };
 template <typename A>
-RowPlan row_plan(const SliceShape& s, const Staging& st, const void* grid_cl, size_t elem, int64_t per_group) {
-  const int mode = row_blend_mode();
+RowPlan row_plan(const SliceShape& s, const Staging& st, const void* grid_cl, size_t elem, int64_t per_group,
+                 const LaunchOptions& opt) {
+  const int mode = opt.row_blend;
   // (32-bit offsets into an image's grid: row_warp)
   const bool fits = s.GD * s.GH * s.GW * s.Cg < (int64_t(1) << 31);
   RowPlan r{mode != 0 && aligned16(grid_cl) && has_fixed_kernel(s) && s.GD * st.nx <= kRowMaxCells && fits,
             mode == 1 && (elem == 4 || elem == 8), 0};
   // (float at LLT's shapes: 35 KB forward, 51 KB backward; where prefetching does not
   // fit, rows are blended without it)
-  const size_t budget = stage_budget() + 48 * 1024, rows = row_buffer_bytes(s, st, sizeof(A));
+  const size_t budget = stage_budget(opt) + 48 * 1024, rows = row_buffer_bytes(s, st, sizeof(A));
   const size_t prefetch = prefetch_bytes(static_cast<int>(per_group), elem);
   r.prefetch = r.prefetch && rows + prefetch <= budget;
   r.smem = rows + (r.prefetch ? prefetch : 0);
@@ -1505,12 +1467,12 @@ RowPlan row_plan(const SliceShape& s, const Staging& st, const void* grid_cl, si
 
 template <typename T>
 cudaError_t forward(const SliceShape& s, const T* grid_cl, const T* guide, const T* input, T* out,
-                    cudaStream_t stream) {
+                    cudaStream_t stream, const LaunchOptions& opt) {
   if (s.B * s.H * s.W == 0) return cudaSuccess;
   using A = acc_t<T>;
   const dim3 threads(kTileX, kTileY);
-  const Staging st = staging_for<A>(s, sizeof(T));
-  const RowPlan rows = row_plan<A>(s, st, grid_cl, sizeof(T), s.kin);
+  const Staging st = staging_for<A>(s, sizeof(T), opt);
+  const RowPlan rows = row_plan<A>(s, st, grid_cl, sizeof(T), s.kin, opt);
   const size_t smem = rows.enabled ? rows.smem : st.bytes(s, sizeof(T));
   const bool vec4 = sizeof(T) == 4 && sizeof(A) == 4 && s.Cg % 4 == 0 && aligned16(grid_cl);
   auto kernel = vec4 ? (st.enabled ? forward_kernel<T, A, 4, true> : forward_kernel<T, A, 4, false>)
@@ -1534,11 +1496,12 @@ cudaError_t forward(const SliceShape& s, const T* grid_cl, const T* guide, const
 
 template <typename T>
 cudaError_t backward_pixels(const SliceShape& s, const T* grid_cl, const T* guide, const T* input,
-                            const T* grad_out, T* grad_input, T* grad_guide, cudaStream_t stream) {
+                            const T* grad_out, T* grad_input, T* grad_guide, cudaStream_t stream,
+                            const LaunchOptions& opt) {
   if (s.B * s.H * s.W == 0 || (!grad_input && !grad_guide)) return cudaSuccess;
   using A = acc_t<T>;
-  const Staging st = staging_for<A>(s, sizeof(T));
-  const RowPlan rows = row_plan<A>(s, st, grid_cl, sizeof(T), s.kin + s.kout);
+  const Staging st = staging_for<A>(s, sizeof(T), opt);
+  const RowPlan rows = row_plan<A>(s, st, grid_cl, sizeof(T), s.kin + s.kout, opt);
   const size_t smem = rows.enabled ? rows.smem : st.bytes(s, sizeof(T));
   auto kernel = st.enabled ? backward_pixels_kernel<T, A, true> : backward_pixels_kernel<T, A, false>;
   if (aligned16(grid_cl))
@@ -1580,27 +1543,28 @@ template int64_t backward_grid_workspace<double>(const SliceShape&);
 
 template <typename T, typename A>
 cudaError_t backward_grid(const SliceShape& s, const T* guide, const T* input, const T* grad_out,
-                          A* work, T* grad_grid, cudaStream_t stream) {
+                          A* work, T* grad_grid, cudaStream_t stream, const LaunchOptions& opt) {
   if (s.B * s.Cg * s.GD * s.GH * s.GW == 0) return cudaSuccess;
   const GridGradLayout l = grid_grad_layout<A>(s);
   const GridGradSplit sp = grid_grad_split(s, l);
   switch (l.zc) {
-    case 1: return launch_backward_grid<T, A, 1>(s, l, sp, guide, input, grad_out, work, grad_grid, stream);
-    case 2: return launch_backward_grid<T, A, 2>(s, l, sp, guide, input, grad_out, work, grad_grid, stream);
-    case 3: return launch_backward_grid<T, A, 3>(s, l, sp, guide, input, grad_out, work, grad_grid, stream);
-    case 4: return launch_backward_grid<T, A, 4>(s, l, sp, guide, input, grad_out, work, grad_grid, stream);
-    default: return launch_backward_grid<T, A, 8>(s, l, sp, guide, input, grad_out, work, grad_grid, stream);
+    case 1: return launch_backward_grid<T, A, 1>(s, l, sp, guide, input, grad_out, work, grad_grid, stream, opt);
+    case 2: return launch_backward_grid<T, A, 2>(s, l, sp, guide, input, grad_out, work, grad_grid, stream, opt);
+    case 3: return launch_backward_grid<T, A, 3>(s, l, sp, guide, input, grad_out, work, grad_grid, stream, opt);
+    case 4: return launch_backward_grid<T, A, 4>(s, l, sp, guide, input, grad_out, work, grad_grid, stream, opt);
+    default: return launch_backward_grid<T, A, 8>(s, l, sp, guide, input, grad_out, work, grad_grid, stream, opt);
   }
 }
 
 #define BS_INSTANTIATE(T)                                                                     \
   template cudaError_t channel_last_grid<T>(const SliceShape&, const T*, T*, cudaStream_t);    \
   template cudaError_t forward<T>(const SliceShape&, const T*, const T*, const T*, T*,          \
-                                  cudaStream_t);                                              \
+                                  cudaStream_t, const LaunchOptions&);                        \
   template cudaError_t backward_pixels<T>(const SliceShape&, const T*, const T*, const T*,      \
-                                          const T*, T*, T*, cudaStream_t);                    \
+                                          const T*, T*, T*, cudaStream_t, const LaunchOptions&); \
   template cudaError_t backward_grid<T, acc_t<T>>(const SliceShape&, const T*, const T*,        \
-                                                  const T*, acc_t<T>*, T*, cudaStream_t);
+                                                  const T*, acc_t<T>*, T*, cudaStream_t,      \
+                                                  const LaunchOptions&);
 BS_INSTANTIATE(float)
 BS_INSTANTIATE(double)
 BS_INSTANTIATE(__half)
