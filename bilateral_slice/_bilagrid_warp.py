@@ -52,6 +52,17 @@ def coordinate_of(xy: wp.array(dtype=Any, ndim=3), centres: int, b: int, p: int,
 
 
 @wp.func
+def pixel_position(rgb: wp.array(dtype=Any, ndim=3), xy: wp.array(dtype=Any, ndim=3), centres: int, b: int, p: int,
+                   H: int, W: int):
+    """The pixel's x and y (its centre, or xy) and its gray guide."""
+    r = rgb[b, p, 0]
+    one = type(r)(1.0)
+    x = coordinate_of(xy, centres, b, p, 0, W, p % wp.max(W, 1), one)
+    y = coordinate_of(xy, centres, b, p, 1, H, p / wp.max(W, 1), one)
+    return x, y, (type(r)(_W0) * r + type(r)(_W1) * rgb[b, p, 1]) + type(r)(_W2) * rgb[b, p, 2]
+
+
+@wp.func
 def factor(hi: int, t: Any):
     if hi == 1:
         return t
@@ -90,11 +101,9 @@ def bilagrid_forward_kernel(grids: wp.array(dtype=Any, ndim=3), slot: wp.array(d
     r = rgb[b, p, 0]
     gg = rgb[b, p, 1]
     bb = rgb[b, p, 2]
-    x = coordinate_of(xy, centres, b, p, 0, W, p % wp.max(W, 1), type(r)(1.0))
-    y = coordinate_of(xy, centres, b, p, 1, H, p / wp.max(W, 1), type(r)(1.0))
+    x, y, gray = pixel_position(rgb, xy, centres, b, p, H, W)
     ix0, ix1, tx, gx = taps(x, GW)
     iy0, iy1, ty, gy = taps(y, GH)
-    gray = (type(r)(_W0) * r + type(r)(_W1) * gg) + type(r)(_W2) * bb
     iz0, iz1, tz, gz = taps(gray, L)
     for k in range(3):
         row = type(r)(0.0)
@@ -126,11 +135,9 @@ def bilagrid_backward_pixels_kernel(grids: wp.array(dtype=Any, ndim=3), slot: wp
     gg = rgb[b, p, 1]
     bb = rgb[b, p, 2]
     zero = type(r)(0.0)
-    x = coordinate_of(xy, centres, b, p, 0, W, p % wp.max(W, 1), type(r)(1.0))
-    y = coordinate_of(xy, centres, b, p, 1, H, p / wp.max(W, 1), type(r)(1.0))
+    x, y, gray = pixel_position(rgb, xy, centres, b, p, H, W)
     ix0, ix1, tx, gx = taps(x, GW)
     iy0, iy1, ty, gy = taps(y, GH)
-    gray = (type(r)(_W0) * r + type(r)(_W1) * gg) + type(r)(_W2) * bb
     iz0, iz1, tz, gz = taps(gray, L)
     dx = zero
     dy = zero
@@ -191,11 +198,9 @@ def bilagrid_backward_grid_kernel(slot: wp.array(dtype=wp.int32), order: wp.arra
         r = rgb[b, p, 0]
         gg = rgb[b, p, 1]
         bb = rgb[b, p, 2]
-        x = coordinate_of(xy, centres, b, p, 0, W, p % wp.max(W, 1), type(r)(1.0))
-        y = coordinate_of(xy, centres, b, p, 1, H, p / wp.max(W, 1), type(r)(1.0))
+        x, y, gray = pixel_position(rgb, xy, centres, b, p, H, W)
         ix0, ix1, tx, gx = taps(x, GW)
         iy0, iy1, ty, gy = taps(y, GH)
-        gray = (type(r)(_W0) * r + type(r)(_W1) * gg) + type(r)(_W2) * bb
         iz0, iz1, tz, gz = taps(gray, L)
         for c in range(8):
             w = (factor((c >> 2) & 1, tz) * factor((c >> 1) & 1, ty)) * factor(c & 1, tx)
