@@ -67,7 +67,7 @@ def _canonical(grids, xy, rgb, grid_idx):
         raise ValueError(f"bilagrid.slice: rgb must be a (..., 3) tensor of 2 to 4 dimensions, got "
                          f"{tuple(rgb.shape) if isinstance(rgb, torch.Tensor) else type(rgb).__name__}")
     B = rgb.shape[0]
-    P = rgb[0, ..., 0].numel()
+    P = math.prod(rgb.shape[1:-1])
     if xy is None:
         if rgb.dim() != 4:
             raise ValueError(f"bilagrid.slice: xy=None (the pixel centres) needs rgb of shape (B, H, W, 3), got "
@@ -85,7 +85,8 @@ def _canonical(grids, xy, rgb, grid_idx):
     if idx.numel() == 1:
         index = idx.reshape(1).expand(B)
     elif idx.dim() >= 1 and idx.shape[0] == B:
-        index = idx.reshape(B, -1)[:, 0]  # lib_bilagrid: the first entry of each batch row
+        # lib_bilagrid: the first entry of each batch row
+        index = idx.reshape(B, -1)[:, 0] if B else idx.new_empty(0)
     else:
         raise ValueError(f"bilagrid.slice: grid_idx must be one index or (B, ...) with B = {B}, got "
                          f"{tuple(idx.shape)}")
@@ -99,16 +100,17 @@ def _canonical(grids, xy, rgb, grid_idx):
 
 
 def slice(bil_grids, xy, rgb, grid_idx, *, return_affine_mats=False, backend="auto"):  # noqa: A001
-    """lib_bilagrid's slice: the grids of `bil_grids` (a BilateralGrid or an (N, 12, L, H, W)
-    tensor) sliced at `xy` (..., 2) in [0, 1] (None: the pixel centres of rgb (B, H, W, 3))
+    """lib_bilagrid's slice: the grids of `bil_grids` (a BilateralGrid, ours or lib_bilagrid's,
+    or an (N, 12, L, H, W) tensor) sliced at `xy` (..., 2) in [0, 1] (None: the pixel centres of rgb (B, H, W, 3))
     and the gray guide of `rgb` (..., 3), the affine colour transform applied. `grid_idx`
     (..., 1): batch row b takes grid grid_idx[b, 0, ...], or one index for all.
 
     Returns {"rgb": (..., 3)}; with return_affine_mats=True also "rgb_affine_mats"
     (..., 3, 4), stored (which the fused path exists to avoid)."""
-    grids = bil_grids.grids if isinstance(bil_grids, BilateralGrid) else bil_grids
+    grids = getattr(bil_grids, "grids", bil_grids)  # ours, lib_bilagrid's own module, or a tensor
     if not isinstance(grids, torch.Tensor):
-        raise TypeError(f"bilagrid.slice: bil_grids must be a BilateralGrid or a tensor, got {type(bil_grids).__name__}")
+        raise TypeError(f"bilagrid.slice: bil_grids must be a BilateralGrid (with .grids) or a tensor, got "
+                        f"{type(bil_grids).__name__}")
     shape = rgb.shape
     c_rgb, c_xy, index, height, width = _canonical(grids, xy, rgb, grid_idx)
     out = bilagrid_slice(grids, c_rgb, index, c_xy, height, width, backend=backend).reshape(shape)

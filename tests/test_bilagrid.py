@@ -409,3 +409,14 @@ def test_warp_kernels_of_both_ops_in_one_process(backend):
                               1, True, "hdrnet", "warp")
         got = bg.slice(grids, None, rgb, index, backend=backend)["rgb"]
         torch.testing.assert_close(got, bg.slice(grids, None, rgb, index, backend="reference")["rgb"])
+
+
+def test_empty_batch_and_their_module():
+    grids = random_grids(2, 3, 3, 3)
+    out = bg.slice(grids, None, torch.rand(0, 4, 5, 3, dtype=torch.float64), torch.zeros(0, 1, dtype=torch.long))
+    assert out["rgb"].shape == (0, 4, 5, 3)
+    if LIB is not None:  # lib_bilagrid's own BilateralGrid module slices too (its .grids)
+        theirs = LIB.BilateralGrid(2, 3, 3, 3).double()
+        rgb = torch.rand(1, 4, 5, 3, dtype=torch.float64)
+        torch.testing.assert_close(bg.slice(theirs, None, rgb, torch.tensor(1))["rgb"],
+                                   bg.slice(theirs.grids, None, rgb, torch.tensor(1))["rgb"])
