@@ -41,6 +41,22 @@ _paths = _clone_paths()
 COMMITTED_GAVE, SEVEN_SCENES = _paths.COMMITTED_GAVE_128, _paths.SEVEN_SCENES
 
 
+def _device(text):
+    """--device: cpu, cuda or cuda:N, and a CUDA device only where torch sees one."""
+    from gave.config import check_device
+
+    problem = "expected cpu, cuda or cuda:N, got 'auto'" if text == "auto" else check_device(text)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    if text.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise argparse.ArgumentTypeError(f"{text}: torch sees no CUDA device here (a CPU build of torch, "
+                                             "or no driver)")
+    return text
+
+
 def _sizes(text):
     """--sizes: HxW[,HxW...], positive."""
     try:
@@ -80,7 +96,7 @@ def _parser():
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
     op = sub.add_parser("op", help="time and memory of the op, every backend side by side")
-    op.add_argument("--device", default="cpu")
+    op.add_argument("--device", type=_device, default="cpu")
     op.add_argument("--configs", default=None,
                     help="comma-separated names (default: all of the device's configs)")
     op.add_argument("--compile-reference", action="store_true",
@@ -95,12 +111,12 @@ def _parser():
     op.add_argument("--repeat", type=whole_number(1), default=10)
     op.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     enc = sub.add_parser("encoder", help="GAVE encoder forward+backward of both views: fused vs reference slicing")
-    enc.add_argument("--device", default="cpu")
+    enc.add_argument("--device", type=_device, default="cpu")
     enc.add_argument("--batch", type=int, default=None, help="default: 8 on CUDA, 2 on the CPU")
     enc.add_argument("--size", type=int, default=128)
     enc.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     sw = sub.add_parser("sweep", help="n_grid x n_group sweep of the op and the encoder, with plots")
-    sw.add_argument("--device", default="cpu")
+    sw.add_argument("--device", type=_device, default="cpu")
     sw.add_argument("--quick", action="store_true", help="tiny sizes, a couple of minutes on a CPU")
     sw.add_argument("--compile-reference", action="store_true")
     sw.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
@@ -114,7 +130,7 @@ def _parser():
     sw.add_argument("--stem", default=None,
                     help="file name stem of what --from-json writes (default: the first file's)")
     ev = sub.add_parser("evaluate", help="gave.evaluate of one checkpoint on real held-out pairs, stage by stage")
-    ev.add_argument("--device", default="cpu")
+    ev.add_argument("--device", type=_device, default="cpu")
     ev.add_argument("--checkpoint", default=COMMITTED_GAVE, help="default: the committed 128x128 GAVE")
     ev.add_argument("--root", default=SEVEN_SCENES,
                     help="an RGB-D sequence in the 3DMatch layout (default: the shared 7-Scenes frames)")
@@ -127,7 +143,7 @@ def _parser():
     ev.add_argument("--baseline-label", default="baseline", help="what to call the baseline, e.g. its commit")
     ev.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     tr = sub.add_parser("train", help="gave.train's step on real pairs: samples/s, peak memory, stage by stage")
-    tr.add_argument("--device", default="cpu")
+    tr.add_argument("--device", type=_device, default="cpu")
     tr.add_argument("--root", default=SEVEN_SCENES,
                     help="an RGB-D sequence in the 3DMatch layout (default: the shared 7-Scenes frames)")
     tr.add_argument("--frames", type=_frames, default="0:0.7", help="the training part of the sequence")
@@ -151,13 +167,13 @@ def _parser():
     tr.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     bgp = sub.add_parser("bilagrid", help="bilateral_slice.bilagrid against lib_bilagrid's formula "
                                           "(and fused-bilagrid on CUDA)")
-    bgp.add_argument("--device", default="cpu")
+    bgp.add_argument("--device", type=_device, default="cpu")
     bgp.add_argument("--quick", action="store_true", help="the 600x600 image and N = 250 only")
     bgp.add_argument("--warmup", type=whole_number(0), default=2)
     bgp.add_argument("--repeat", type=whole_number(1), default=5)
     bgp.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     idn = sub.add_parser("identity", help="digests of the native op's outputs and gradients (bit identity of builds)")
-    idn.add_argument("--device", default="cpu")
+    idn.add_argument("--device", type=_device, default="cpu")
     idn.add_argument("--out", default=None, metavar="JSON", help="where this build's digests go")
     idn.add_argument("--compare", nargs=2, default=None, metavar=("OLD", "NEW"),
                      help="two digest files: write the table of what differs (to --markdown)")

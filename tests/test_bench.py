@@ -121,6 +121,15 @@ def test_evaluate_benchmark_options_are_usage_errors(flag, value):
     assert proc.returncode == 2 and f"argument {flag}" in proc.stderr and "Traceback" not in proc.stderr
 
 
+@pytest.mark.parametrize("command", ["op", "bilagrid", "identity"])
+@pytest.mark.parametrize("device", ["bogus", "auto"] + ([] if torch.cuda.is_available() else ["cuda"]))
+def test_benchmark_devices_are_usage_errors(command, device):
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "bench", command, "--device", device], capture_output=True, text=True)
+    assert proc.returncode == 2 and "argument --device" in proc.stderr and "Traceback" not in proc.stderr
+
 
 def test_train_benchmark_times_steps_stages_and_a_loss_curve(tmp_path, seven_scenes):
     """Real pairs through gave.train's step: both data paths timed, every stage took time and
