@@ -13,6 +13,7 @@ import torch.nn.functional as F
 
 from bilateral_slice import bilagrid as bg
 from bilateral_slice._backends import bilagrid_unavailable_reason
+from bilateral_slice._bilagrid_reference import pixel_centres
 
 from .measure import cpu_peaks_in_subprocess, median_ms, peak_memory
 
@@ -52,9 +53,8 @@ def make_inputs(row, device, seed=0):
     rgb = torch.rand(1, H, W, 3, generator=g)
     if row.xy == "explicit":
         xy = torch.rand(1, H, W, 2, generator=g)
-    else:
-        ys, xs = torch.meshgrid((torch.arange(H) + 0.5) / H, (torch.arange(W) + 0.5) / W, indexing="ij")
-        xy = torch.stack([xs, ys], -1)[None]
+    else:  # the centres, which lib_bilagrid's formula takes as xy (ours: xy=None)
+        xy = pixel_centres(H, W, 1, torch.float32, "cpu").reshape(1, H, W, 2)
     gout = torch.randn(1, H, W, 3, generator=g)
     return [t.to(device) for t in (grids, rgb, xy, gout)]
 

@@ -52,14 +52,19 @@ def coordinate_of(xy: wp.array(dtype=Any, ndim=3), centres: int, b: int, p: int,
 
 
 @wp.func
-def pixel_position(rgb: wp.array(dtype=Any, ndim=3), xy: wp.array(dtype=Any, ndim=3), centres: int, b: int, p: int,
-                   H: int, W: int):
-    """The pixel's x and y (its centre, or xy) and its gray guide."""
+def pixel_taps(rgb: wp.array(dtype=Any, ndim=3), xy: wp.array(dtype=Any, ndim=3), centres: int, b: int, p: int,
+               H: int, W: int, L: int, GH: int, GW: int):
+    """The pixel's taps on x and y (its centre, or xy) and on its gray guide: (i0, i1, t, gate)
+    of each axis in turn."""
     r = rgb[b, p, 0]
     one = type(r)(1.0)
     x = coordinate_of(xy, centres, b, p, 0, W, p % wp.max(W, 1), one)
     y = coordinate_of(xy, centres, b, p, 1, H, p / wp.max(W, 1), one)
-    return x, y, (type(r)(_W0) * r + type(r)(_W1) * rgb[b, p, 1]) + type(r)(_W2) * rgb[b, p, 2]
+    gray = (type(r)(_W0) * r + type(r)(_W1) * rgb[b, p, 1]) + type(r)(_W2) * rgb[b, p, 2]
+    ix0, ix1, tx, gx = taps(x, GW)
+    iy0, iy1, ty, gy = taps(y, GH)
+    iz0, iz1, tz, gz = taps(gray, L)
+    return ix0, ix1, tx, gx, iy0, iy1, ty, gy, iz0, iz1, tz, gz
 
 
 @wp.func
@@ -101,10 +106,7 @@ def bilagrid_forward_kernel(grids: wp.array(dtype=Any, ndim=3), slot: wp.array(d
     r = rgb[b, p, 0]
     gg = rgb[b, p, 1]
     bb = rgb[b, p, 2]
-    x, y, gray = pixel_position(rgb, xy, centres, b, p, H, W)
-    ix0, ix1, tx, gx = taps(x, GW)
-    iy0, iy1, ty, gy = taps(y, GH)
-    iz0, iz1, tz, gz = taps(gray, L)
+    ix0, ix1, tx, gx, iy0, iy1, ty, gy, iz0, iz1, tz, gz = pixel_taps(rgb, xy, centres, b, p, H, W, L, GH, GW)
     for k in range(3):
         row = type(r)(0.0)
         for j in range(4):
@@ -135,10 +137,7 @@ def bilagrid_backward_pixels_kernel(grids: wp.array(dtype=Any, ndim=3), slot: wp
     gg = rgb[b, p, 1]
     bb = rgb[b, p, 2]
     zero = type(r)(0.0)
-    x, y, gray = pixel_position(rgb, xy, centres, b, p, H, W)
-    ix0, ix1, tx, gx = taps(x, GW)
-    iy0, iy1, ty, gy = taps(y, GH)
-    iz0, iz1, tz, gz = taps(gray, L)
+    ix0, ix1, tx, gx, iy0, iy1, ty, gy, iz0, iz1, tz, gz = pixel_taps(rgb, xy, centres, b, p, H, W, L, GH, GW)
     dx = zero
     dy = zero
     dz = zero
@@ -198,10 +197,7 @@ def bilagrid_backward_grid_kernel(slot: wp.array(dtype=wp.int32), order: wp.arra
         r = rgb[b, p, 0]
         gg = rgb[b, p, 1]
         bb = rgb[b, p, 2]
-        x, y, gray = pixel_position(rgb, xy, centres, b, p, H, W)
-        ix0, ix1, tx, gx = taps(x, GW)
-        iy0, iy1, ty, gy = taps(y, GH)
-        iz0, iz1, tz, gz = taps(gray, L)
+        ix0, ix1, tx, gx, iy0, iy1, ty, gy, iz0, iz1, tz, gz = pixel_taps(rgb, xy, centres, b, p, H, W, L, GH, GW)
         for c in range(8):
             w = (factor((c >> 2) & 1, tz) * factor((c >> 1) & 1, ty)) * factor(c & 1, tx)
             cell = corner(c, ix0, ix1, iy0, iy1, iz0, iz1, GH, GW)
