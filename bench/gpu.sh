@@ -2,10 +2,13 @@
 # Everything that waits for a card, in one run on a CUDA machine, most valuable first. Each
 # step writes its results under --out as soon as they exist, so a run cut short keeps what it
 # had; a step that fails is noted in gpu_run.md and the next one runs.
-#   bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,op,evaluate,train] [--carry DIR]
-#        [--archive FILE.tar.gz] [--dry-run]
+#   bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,op,bilagrid,evaluate,train] [--carry DIR]
+#        [--archive FILE.tar.gz] [--resume] [--dry-run]
 # --archive: after every step, the whole --out folder as one archive (where only a few files
 #   may come back from the machine).
+# --resume: --out holds an earlier call's results (its archive unpacked, carried with the tree):
+#   the steps that call finished on the same tree are skipped, the rest run (build always runs:
+#   every call gets a fresh machine). Two calls of under 9 minutes cover all the steps.
 # --dry-run (any machine): lists the commands each step would run, in gpu_run.md, running none.
 # The carry folder is what bench/gpu_prepare.sh made on a CPU machine (the baselines, the
 # frames, fused-bilagrid's source); its manifest names the commits.
@@ -14,16 +17,19 @@
 #   tests     the CUDA tests with BILATERAL_SLICE_REQUIRE=native: tests_cuda.md
 #   identity  the native op's bits, baseline build against this one: identity_cuda.md
 #   op        bench op --compile-reference with the baseline's rows and fused-bilagrid's: op_cuda.md
+#   bilagrid  bench bilagrid --device cuda (native CUDA, Warp, lib_bilagrid's formula and
+#             fused-bilagrid): bilagrid_cuda.md
 #   evaluate  bench evaluate against the evaluate baseline's gave: evaluate_cuda.md
 #   train     bench train (--curve-steps 300, --profile) against the train baseline's gave:
 #             train_cuda.md, train_cuda_loss.png, train_cuda_profile.md
 set -uo pipefail
 cd "$(dirname "$0")/.."
 clone=$(pwd)
-out="" carry=.device_carry steps=build,tests,identity,op,evaluate,train dry=0 archive=""
-usage="usage: bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,op,evaluate,train] [--carry DIR] [--archive FILE] [--dry-run]"
+out="" carry=.device_carry steps=build,tests,identity,op,bilagrid,evaluate,train dry=0 archive="" resume=0
+usage="usage: bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,op,bilagrid,evaluate,train] [--carry DIR] [--archive FILE] [--resume] [--dry-run]"
 while [ $# -gt 0 ]; do
   [ "$1" = --dry-run ] && { dry=1; shift; continue; }
+  [ "$1" = --resume ] && { resume=1; shift; continue; }
   [ $# -ge 2 ] || { echo "$usage" >&2; exit 2; }
   case "$1" in
     --out) out="$2" ;;
@@ -35,7 +41,7 @@ while [ $# -gt 0 ]; do
   shift 2
 done
 for s in ${steps//,/ }; do
-  case "$s" in build|tests|identity|op|evaluate|train) ;; *) echo "gpu.sh: --steps: unknown step $s" >&2; exit 2 ;; esac
+  case "$s" in build|tests|identity|op|bilagrid|evaluate|train) ;; *) echo "gpu.sh: --steps: unknown step $s" >&2; exit 2 ;; esac
 done
 [ -f "$carry/manifest.sh" ] || { echo "gpu.sh: no $carry/manifest.sh: run bash bench/gpu_prepare.sh first" >&2; exit 2; }
 source "$carry/manifest.sh"
@@ -53,7 +59,11 @@ export BILATERAL_SLICE_CUDA_ARCHS=$arch MAX_JOBS=${MAX_JOBS:-16} PYTHONUNBUFFERE
 mkdir -p "$out" && out=$(cd "$out" && pwd)
 frames="$carry/$FRAMES"
 fused_path=${FUSED_BILAGRID:+$carry/fused-bilagrid}
-wants() { [[ ",$steps," == *",$1,"* ]]; }
+# A step is done once it ran to its end (whatever its tests or rows said); --resume skips those
+# that an earlier call finished on this same tree, and the build, which every machine needs.
+done_before() { [ $resume = 1 ] && [ "$1" != build ] && grep -q "^| $1 | done on $COMMIT |" "$out/gpu_run.md" 2>/dev/null; }
+wants() { [[ ",$steps," == *",$1,"* ]] && ! done_before "$1"; }
+finished() { [ $dry = 1 ] || log "$1" "done on $COMMIT" "-"; }
 log() {
   echo "| $1 | $2 | $3 |" >> "$out/gpu_run.md"; echo "[gpu.sh] $1: $2 ($3)" >&2
   if [ -n "$archive" ]; then  # written whole, then renamed: a run cut short leaves the last one
@@ -69,9 +79,13 @@ run_step() {  # run_step NAME SECONDS COMMAND...: timed, limited, logged
   log "$name" "$([ $rc = 0 ] && echo ok || ([ $rc = 124 ] && echo "cut at ${limit} s" || echo "failed, exit $rc"))" "$((SECONDS - t0)) s"
   return $rc
 }
-{ echo "# bench/gpu.sh on $card, $(date -u +%Y-%m-%dT%H:%MZ)"; echo
-  echo "Tree $COMMIT; op baseline $OP_BASELINE, evaluate baseline $EVALUATE_BASELINE, train baseline $TRAIN_BASELINE, fused-bilagrid ${FUSED_BILAGRID:-absent}."; echo
-  echo "| step | outcome | wall |"; echo "|---|---|---|"; } > "$out/gpu_run.md"
+if [ $resume = 1 ] && [ -f "$out/gpu_run.md" ]; then
+  echo "| resume | $(date -u +%Y-%m-%dT%H:%MZ) on $card, tree $COMMIT | - |" >> "$out/gpu_run.md"
+else
+  { echo "# bench/gpu.sh on $card, $(date -u +%Y-%m-%dT%H:%MZ)"; echo
+    echo "Tree $COMMIT; op baseline $OP_BASELINE, evaluate baseline $EVALUATE_BASELINE, train baseline $TRAIN_BASELINE, fused-bilagrid ${FUSED_BILAGRID:-absent}."; echo
+    echo "| step | outcome | wall |"; echo "|---|---|---|"; } > "$out/gpu_run.md"
+fi
 [ $dry = 1 ] || nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv > "$out/nvidia-smi.txt" 2>&1
 
 build_all() {
@@ -96,6 +110,7 @@ if wants tests; then
   BENCH_COMMIT=$COMMIT BILATERAL_SLICE_REQUIRE=native run_step tests 240 \
     python -m pytest -q -p no:cacheprovider tests -k "(cuda or nonfinite) and not on_host" --junitxml "$out/tests_cuda.xml"
   [ $dry = 1 ] || python -m bench.junit "$out/tests_cuda.xml" --out "$out/tests_cuda.md" --commit "$COMMIT" > /dev/null
+  finished tests
 fi
 
 if wants identity; then
@@ -107,6 +122,7 @@ if wants identity; then
       --labels "$OP_BASELINE,$COMMIT" --markdown "$out/identity_cuda.md" > /dev/null
     log identity "$(sed -n 5p "$out/identity_cuda.md")" "-"
   fi
+  finished identity
 fi
 
 if wants op; then
@@ -116,6 +132,13 @@ if wants op; then
   [ -f "$out/op-baseline/op_cuda.json" ] && baseline_args=(--baseline "$out/op-baseline/op_cuda.json" --baseline-label "$OP_BASELINE")
   BENCH_COMMIT=$COMMIT PYTHONPATH="${fused_path:+$fused_path:}${PYTHONPATH:-}" run_step op 240 \
     python -m bench op --device cuda --compile-reference "${baseline_args[@]}" --out "$out"
+  finished op
+fi
+
+if wants bilagrid; then
+  BENCH_COMMIT=$COMMIT PYTHONPATH="${fused_path:+$fused_path:}${PYTHONPATH:-}" run_step bilagrid 240 \
+    python -m bench bilagrid --device cuda --out "$out"
+  finished bilagrid
 fi
 
 if wants evaluate; then
@@ -123,6 +146,7 @@ if wants evaluate; then
     python -m bench evaluate --device cuda --root "$frames" --checkpoint "$clone/results/comparison-gpu-128px/gave_7scenes_seed0_fp16.pt" --out "$out/evaluate-baseline")
   BENCH_COMMIT=$COMMIT run_step evaluate 150 python -m bench evaluate --device cuda --root "$frames" \
     --baseline "$out/evaluate-baseline/evaluate_cuda.json" --baseline-label "$EVALUATE_BASELINE" --out "$out"
+  finished evaluate
 fi
 
 if wants train; then
@@ -130,6 +154,7 @@ if wants train; then
     python -m bench train --device cuda --root "$frames" --curve-steps 300 --out "$out/train-baseline")
   BENCH_COMMIT=$COMMIT run_step train 300 python -m bench train --device cuda --root "$frames" --curve-steps 300 \
     --profile --baseline "$out/train-baseline/train_cuda.json" --baseline-label "$TRAIN_BASELINE" --out "$out"
+  finished train
 fi
 log all "done" "${SECONDS} s"
 cat "$out/gpu_run.md"

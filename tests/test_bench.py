@@ -241,12 +241,22 @@ def test_gpu_prepare_gathers_the_carry_and_the_dry_run_lists_every_step(tmp_path
                          timeout=120)
     assert dry.returncode == 0, dry.stderr
     run = (out / "gpu_run.md").read_text()
-    for step in ("build", "tests", "identity_this", "identity_baseline", "op_baseline", "op", "evaluate_baseline",
-                 "evaluate", "train_baseline", "train"):
+    for step in ("build", "tests", "identity_this", "identity_baseline", "op_baseline", "op", "bilagrid",
+                 "evaluate_baseline", "evaluate", "train_baseline", "train"):
         assert f"| {step} | would run: " in run
     assert f"(in {carry / 'op-baseline'}) python -m bench identity --device cuda" in run
     assert f"(in {carry / 'train-baseline'}) python -m bench train --device cuda --root {carry / 'frames' / 'seq'}" in run
     assert (tmp_path / "all.tar.gz").stat().st_size > 0
+    # --resume: the steps an earlier call finished on this tree are skipped, the build never.
+    commit = next(line.split("=", 1)[1] for line in manifest.splitlines() if line.startswith("COMMIT="))
+    (out / "gpu_run.md").write_text(f"| build | done on {commit} | - |\n| tests | done on {commit} | - |\n"
+                                    f"| op | done on other | - |\n")
+    resumed = subprocess.run(["bash", "bench/gpu.sh", "--dry-run", "--resume", "--carry", str(carry), "--out", str(out)],
+                             cwd=root, capture_output=True, text=True, timeout=120)
+    assert resumed.returncode == 0, resumed.stderr
+    run = (out / "gpu_run.md").read_text()
+    assert "| resume |" in run and "| build | would run: " in run and "| op | would run: " in run
+    assert "| tests | would run: " not in run
     wrong = subprocess.run(["bash", "bench/gpu.sh", "--dry-run", "--carry", str(carry), "--steps", "build,nope"],
                            cwd=root, capture_output=True, text=True, timeout=60)
     assert wrong.returncode == 2 and "unknown step nope" in wrong.stderr
