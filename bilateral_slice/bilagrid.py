@@ -4,9 +4,11 @@ examples/lib_bilagrid.py): the same names and signatures,
 
     from bilateral_slice.bilagrid import BilateralGrid, slice, total_variation_loss
 
-with the slice fused (the twelve coefficients per pixel are never stored) and its
-gradients deterministic, on the CPU (native kernels), Warp (CPU and CUDA) and the
+(also color_correct, bilateral_grid_tv_loss, BilateralGridCP4D and slice4d), with the
+slice fused (the twelve coefficients per pixel are never stored) and its gradients
+deterministic, on the CPU (native kernels), Warp (CPU and CUDA) and the
 reference. Pass xy=None for the pixel centres of (B, H, W, 3) images: the fast path.
+fused-bilagrid's conventions: bilateral_slice.fused_bilagrid.
 Semantics: docs/semantics.md, "bilagrid_slice"; usage: docs/bilagrid.md.
 """
 
@@ -18,44 +20,74 @@ from torch import nn
 
 from . import _bilagrid_ops as ops
 from ._backends import bilagrid_unavailable_reason, resolve_backend
+from ._bilagrid4d import BilateralGridCP4D, slice4d
+from ._bilagrid_common import color_affine_transform, rgb2gray, total_variation_loss
 from ._bilagrid_reference import GRAY, bilagrid_slice_reference, coefficients, pixel_centres
 
-__all__ = ["BilateralGrid", "bilagrid_slice", "color_affine_transform", "rgb2gray", "slice",
-           "total_variation_loss"]
+__all__ = ["BilateralGrid", "BilateralGridCP4D", "bilagrid_slice", "bilateral_grid_tv_loss", "color_affine_transform",
+           "color_correct", "rgb2gray", "slice", "slice4d", "total_variation_loss"]
 
 
-def rgb2gray(rgb):
-    """BT.601 gray in [-1, 1] from rgb (..., 3) in [0, 1]: (..., 1), as lib_bilagrid's rgb2gray."""
-    weight = torch.tensor([list(GRAY)], dtype=rgb.dtype, device=rgb.device)
-    return (rgb @ weight.T) * 2.0 - 1.0
+def bilateral_grid_tv_loss(model, config):
+    """lib_bilagrid's: the total variation of each module's grids in `model.bil_grids`, times
+    `config.bilgrid_tv_loss_mult`, summed."""
+    total = 0.0
+    for bil_grids in model.bil_grids:
+        total = total + config.bilgrid_tv_loss_mult * total_variation_loss(bil_grids.grids)
+    return total
 
 
-def color_affine_transform(affine_mats, rgb):
-    """affine_mats (..., 3, 4) applied to rgb (..., 3): (..., 3), as lib_bilagrid's."""
-    return torch.matmul(affine_mats[..., :3], rgb.unsqueeze(-1)).squeeze(-1) + affine_mats[..., 3]
+def color_correct(img, ref, num_iters=5, eps=0.5 / 255):
+    """lib_bilagrid's colour matching of img (..., C) to ref (..., C), both in [0, 1]: per
+    output channel, a least-squares fit of ref's channel by the quadratic expansion of img's
+    pixels (the products c_i c_j for i <= j, the channels, 1), over the pixels unclipped
+    ([eps, 1 - eps]) in img, in ref and in the current estimate; the estimate is the fit
+    clipped to [0, 1], refitted num_iters times. Returns img's shape."""
+    if img.shape[-1] != ref.shape[-1]:
+        raise ValueError(f"img's {img.shape[-1]} and ref's {ref.shape[-1]} channels must match")
+    C = img.shape[-1]
+    est, target = img.reshape(-1, C), ref.reshape(-1, C)
+
+    def unclipped(z):
+        return (z >= eps) & (z <= 1 - eps)
+
+    fixed = unclipped(est) & unclipped(target)  # img's and ref's own saturation, per channel
+    for _ in range(num_iters):
+        terms = [est[:, i:i + 1] * est[:, i:] for i in range(C)] + [est, torch.ones_like(est[:, :1])]
+        design = torch.cat(terms, -1)  # (P, K)
+        rows = (fixed & unclipped(est)).T[:, :, None]  # (C, P, 1): the rows each channel's fit uses
+        weights = torch.linalg.lstsq(torch.where(rows, design, 0), torch.where(rows, target.T[:, :, None], 0),
+                                     rcond=-1).solution[..., 0].T  # (K, C)
+        if not bool(torch.isfinite(weights).all()):
+            raise ValueError("color_correct: the colour fit is not finite (non-finite values in img or ref?)")
+        est = (design @ weights).clamp(0, 1)
+    return est.reshape(img.shape)
 
 
-def total_variation_loss(x):
-    """lib_bilagrid's total variation of x (B, C, ...): per axis from 2 on, the sum of squared
-    neighbour differences over the elements per batch entry, summed, divided by B. Taken on
-    views (no index_select copies)."""
-    tv = 0
-    for i in range(2, x.dim()):
-        n = x.shape[i]
-        d = x.narrow(i, 1, n - 1) - x.narrow(i, 0, n - 1)
-        count = max(float(math.prod(d.shape[1:])), 1.0)
-        tv = tv + d.square().sum() / count
-    return tv / x.shape[0]
+def _under_autocast(t):
+    return isinstance(t, torch.Tensor) and t.device.type in ("cpu", "cuda") and torch.is_autocast_enabled(
+        t.device.type)
 
 
 def bilagrid_slice(grids, rgb, grid_index, xy=None, height=0, width=0, backend="auto"):
     """The fused op on canonical shapes: grids (N, 12, L, GH, GW), rgb (B, P, 3), grid_index
     (B,) int64, xy (B, P, 2) or None for the pixel centres of a height x width image
-    (P = height * width). Returns (B, P, 3). backend: "auto", "native", "warp", "reference"."""
+    (P = height * width). Returns (B, P, 3). backend: "auto", "native", "warp", "reference".
+    Under autocast it runs in float32, as bilateral_slice_apply does."""
+    if _under_autocast(rgb):
+        grids, rgb = grids.float(), rgb.float()
+        xy = None if xy is None else xy.float()
+    if xy is not None and rgb.shape[0] * rgb.shape[1] == 0 and tuple(xy.shape) == (*rgb.shape[:2], 2):
+        xy, height, width = None, 1, rgb.shape[1]  # no pixels: the op's empty xy, as 1 x P centres
     xy_t = rgb.new_empty(0) if xy is None else xy
     ops.check_canonical(grids, rgb, xy_t, grid_index, height, width)
     name = resolve_backend(backend, rgb.device, rgb.dtype, unavailable=bilagrid_unavailable_reason)
     if name == "reference":
+        if not torch.compiler.is_compiling() and grid_index.numel():  # the fused ops check it themselves
+            lo, hi = int(grid_index.min()), int(grid_index.max())
+            if lo < 0 or hi >= grids.shape[0]:
+                raise IndexError(f"bilagrid_slice: grid_index must lie in [0, {grids.shape[0]}), got values in "
+                                 f"[{lo}, {hi}]")
         return bilagrid_slice_reference(grids, rgb, xy, grid_index, height, width)
     op = ops.native_forward if name == "native" else ops.warp_forward
     return op(grids, rgb, xy_t, grid_index, height, width)
@@ -90,10 +122,8 @@ def _canonical(grids, xy, rgb, grid_idx):
     else:
         raise ValueError(f"bilagrid.slice: grid_idx must be one index or (B, ...) with B = {B}, got "
                          f"{tuple(idx.shape)}")
+    # Its range is checked inside the op (no host sync, nothing data-dependent to trace).
     index = index.long().contiguous()
-    if B and not (int(index.min()) >= 0 and int(index.max()) < grids.shape[0]):
-        raise IndexError(f"bilagrid.slice: grid_idx must lie in [0, {grids.shape[0]}) (the number of grids), got "
-                         f"values in [{int(index.min())}, {int(index.max())}]")
     if rgb.dtype != grids.dtype:
         raise TypeError(f"bilagrid.slice: rgb is {rgb.dtype} but the grids are {grids.dtype}; they must match")
     return rgb.reshape(B, P, 3), xy, index, height, width
@@ -111,6 +141,9 @@ def slice(bil_grids, xy, rgb, grid_idx, *, return_affine_mats=False, backend="au
     if not isinstance(grids, torch.Tensor):
         raise TypeError(f"bilagrid.slice: bil_grids must be a BilateralGrid (with .grids) or a tensor, got "
                         f"{type(bil_grids).__name__}")
+    if _under_autocast(rgb):  # float32, as bilateral_slice_apply under autocast
+        grids, rgb = grids.float(), rgb.float()
+        xy = xy.float() if isinstance(xy, torch.Tensor) else xy
     shape = rgb.shape
     c_rgb, c_xy, index, height, width = _canonical(grids, xy, rgb, grid_idx)
     out = bilagrid_slice(grids, c_rgb, index, c_xy, height, width, backend=backend).reshape(shape)
@@ -136,7 +169,10 @@ class BilateralGrid(nn.Module):
         grid = identity.view(1, 12, 1, 1, 1).expand(num, 12, grid_W, grid_Y, grid_X)
         self.grids = nn.Parameter(grid.contiguous())
         self.register_buffer("rgb2gray_weight", torch.tensor([list(GRAY)]))
-        self.rgb2gray = lambda rgb: (rgb @ self.rgb2gray_weight.T) * 2.0 - 1.0
+
+    def rgb2gray(self, rgb):
+        """lib_bilagrid's guide from the float32 buffer (a method: the module pickles and copies)."""
+        return (rgb @ self.rgb2gray_weight.T) * 2.0 - 1.0
 
     def tv_loss(self):
         return total_variation_loss(self.grids)

@@ -315,8 +315,11 @@ def test_errors_name_the_argument():
         bg.slice(grids, None, torch.rand(2, 5, 3), torch.tensor([0]))
     with pytest.raises(ValueError, match="xy must be"):
         bg.slice(grids, torch.rand(1, 5, 2), rgb, torch.tensor([0]))
-    with pytest.raises(IndexError, match=r"grid_idx must lie in \[0, 2\)"):
-        bg.slice(grids, None, rgb, torch.tensor([2]))
+    for backend in [p.values[0] for p in BACKENDS if not p.marks]:  # checked inside each op
+        with pytest.raises(IndexError, match=r"grid_index must lie in \[0, 2\)"):
+            bg.slice(grids, None, rgb, torch.tensor([2]), backend=backend)
+        with pytest.raises(IndexError, match=r"grid_index must lie in \[0, 2\)"):
+            bg.slice(grids, None, rgb, torch.tensor([-1]), backend=backend)
     with pytest.raises(TypeError, match="grid_idx must hold integers"):
         bg.slice(grids, None, rgb, torch.tensor([0.0]))
     with pytest.raises(TypeError, match="rgb is torch.float64 but the grids are torch.float32"):
