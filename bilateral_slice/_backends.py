@@ -12,6 +12,7 @@ AUTO_ORDER = ("native", "warp", "reference")
 ENV_BACKEND = "BILATERAL_SLICE_BACKEND"
 
 NATIVE_CPU_DTYPES = (torch.float32, torch.float64)
+BILAGRID_NATIVE_CPU_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
 NATIVE_CUDA_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
 WARP_DTYPES = (torch.float32, torch.float64)
 
@@ -67,9 +68,10 @@ def bilagrid_unavailable_reason(backend, device, dtype=None):
     if backend == "native" and device.type == "cuda":
         return ("bilagrid_slice has no native CUDA kernels yet (they land once measured on a card; "
                 "docs/bilagrid.md); backend='warp' or 'reference' run on CUDA tensors")
-    if backend == "native" and dtype is not None and dtype not in NATIVE_CPU_DTYPES:
-        return f"the native CPU kernel supports {[str(d) for d in NATIVE_CPU_DTYPES]}, not {dtype}"
-    return unavailable_reason(backend, device, dtype)
+    if backend == "native" and dtype is not None and dtype not in BILAGRID_NATIVE_CPU_DTYPES:
+        return f"the native CPU kernel supports {[str(d) for d in BILAGRID_NATIVE_CPU_DTYPES]}, not {dtype}"
+    # bilagrid's own native kernels take the half types too: their dtype is checked above
+    return unavailable_reason(backend, device, None if backend == "native" else dtype)
 
 
 def resolve_backend(backend, device, dtype=None, unavailable=unavailable_reason):

@@ -340,8 +340,8 @@ def test_native_op_checks_its_arguments():
         op(grids, rgb, rgb.new_empty(0), torch.tensor([5]), 5, 6)
     with pytest.raises(ValueError, match="height \\* width"):
         op(grids, rgb, rgb.new_empty(0), torch.tensor([0]), 4, 6)
-    with pytest.raises(TypeError, match="float32 and float64"):
-        op(grids.half(), rgb.half(), rgb.new_empty(0), torch.tensor([0]), 5, 6)
+    with pytest.raises(TypeError, match="float32, float64, float16 and bfloat16"):
+        op(grids.int(), rgb.int(), rgb.new_empty(0), torch.tensor([0]), 5, 6)
     with pytest.raises(ValueError, match="no xy was given"):
         torch.ops.bilateral_slice.bilagrid_backward(rgb, grids, rgb, rgb.new_empty(0), torch.tensor([0]), 5, 6,
                                                     [False, False, True])

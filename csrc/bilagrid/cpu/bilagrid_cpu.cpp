@@ -11,7 +11,11 @@
 // consecutive pixels of the images that use one grid, into the item's own buffer; the
 // items of a grid are then added in item order. The items depend on the shapes only
 // (never on the thread count), so the bits do not either.
+//
+// Types: S is the tensors' storage type, T = opmath_type<S> the arithmetic's (float for
+// float16 and bfloat16, whose pixels are loaded and stored in S; S itself otherwise).
 #include <ATen/ATen.h>
+#include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
@@ -46,8 +50,9 @@ Shape check_args(const at::Tensor& grids, const at::Tensor& rgb, const at::Tenso
                     "bilagrid_slice: grids must be (N, 12, L, H, W), got ", grids.sizes());
   TORCH_CHECK_VALUE(rgb.dim() == 3 && rgb.size(2) == 3, "bilagrid_slice: rgb must be (B, P, 3), got ",
                     rgb.sizes());
-  TORCH_CHECK_TYPE(grids.scalar_type() == at::kFloat || grids.scalar_type() == at::kDouble,
-                   "bilagrid_slice: the native CPU kernel supports float32 and float64, got ",
+  TORCH_CHECK_TYPE(grids.scalar_type() == at::kFloat || grids.scalar_type() == at::kDouble ||
+                       grids.scalar_type() == at::kHalf || grids.scalar_type() == at::kBFloat16,
+                   "bilagrid_slice: the native CPU kernel supports float32, float64, float16 and bfloat16, got ",
                    grids.scalar_type(), " (backend='reference' takes others)");
   TORCH_CHECK_TYPE(rgb.scalar_type() == grids.scalar_type(), "bilagrid_slice: rgb is ", rgb.scalar_type(),
                    " but grids are ", grids.scalar_type(), "; they must share one dtype");
@@ -122,8 +127,8 @@ struct Centres {
 
 // fn(p, x taps, y taps) for the pixels [p0, p1) of image b in order, from its xy or the
 // pixel centres (rows and columns counted, not divided out, per pixel).
-template <typename T, typename Fn>
-void walk(const Shape& s, const Centres<T>& centres, const T* xy, int64_t b, int64_t p0, int64_t p1, Fn&& fn) {
+template <typename T, typename S, typename Fn>
+void walk(const Shape& s, const Centres<T>& centres, const S* xy, int64_t b, int64_t p0, int64_t p1, Fn&& fn) {
   if (s.centres) {
     int64_t row = p0 / s.W, col = p0 % s.W;
     for (int64_t p = p0; p < p1; ++p) {
@@ -135,13 +140,13 @@ void walk(const Shape& s, const Centres<T>& centres, const T* xy, int64_t b, int
     }
     return;
   }
-  const T* v = xy + 2 * b * s.P;
-  for (int64_t p = p0; p < p1; ++p) fn(p, Taps<T>(v[2 * p], s.GW), Taps<T>(v[2 * p + 1], s.GH));
+  const S* v = xy + 2 * b * s.P;
+  for (int64_t p = p0; p < p1; ++p) fn(p, Taps<T>(T(v[2 * p]), s.GW), Taps<T>(T(v[2 * p + 1]), s.GH));
 }
 
 // parallel_for over every pixel, in blocks of consecutive pixels of one image.
-template <typename T, typename Fn>
-void for_all_pixels(const Shape& s, const Centres<T>& centres, const T* xy, Fn&& fn) {
+template <typename T, typename S, typename Fn>
+void for_all_pixels(const Shape& s, const Centres<T>& centres, const S* xy, Fn&& fn) {
   constexpr int64_t kBlock = 4096;
   const int64_t blocks = (s.P + kBlock - 1) / kBlock;
   at::parallel_for(0, s.B * blocks, 1, [&](int64_t begin, int64_t end) {
@@ -169,19 +174,34 @@ void apply(const T A[kCoefs], const T* c, T* out) {
   for (int k = 0; k < 3; ++k) out[k] = ((A[4 * k] * c[0] + A[4 * k + 1] * c[1]) + A[4 * k + 2] * c[2]) + A[4 * k + 3];
 }
 
-template <typename T>
-void forward_kernel(const Shape& s, const T* gridT, const int64_t* slot, const T* rgb, const T* xy, T* out) {
+// n values of S loaded into T, and stored back.
+template <typename T, int n, typename S>
+std::array<T, n> load(const S* p) {
+  std::array<T, n> v;
+  for (int k = 0; k < n; ++k) v[k] = T(p[k]);
+  return v;
+}
+
+template <typename S, typename T, size_t n>
+void store(const std::array<T, n>& v, S* p) {
+  for (size_t k = 0; k < n; ++k) p[k] = S(v[k]);
+}
+
+template <typename T, typename S>
+void forward_kernel(const Shape& s, const T* gridT, const int64_t* slot, const S* rgb, const S* xy, S* out) {
   const Centres<T> centres(s);
   for_all_pixels(s, centres, xy, [&](int64_t b, int64_t p, const Taps<T>& tx, const Taps<T>& ty) {
     const int64_t q = b * s.P + p;
-    const T* c = rgb + 3 * q;
+    const auto c = load<T, 3>(rgb + 3 * q);
     const T* g = gridT + slot[b] * s.cells() * kCoefs;
     int64_t cell[8];
     T w[8], A[kCoefs] = {};
-    corners(s, {tx, ty, Taps<T>(gray_of(c), s.L)}, cell, w);
+    corners(s, {tx, ty, Taps<T>(gray_of(c.data()), s.L)}, cell, w);
     for (int k = 0; k < 8; ++k)
       for (int j = 0; j < kCoefs; ++j) A[j] += w[k] * g[cell[k] * kCoefs + j];
-    apply(A, c, out + 3 * q);
+    std::array<T, 3> o;
+    apply(A, c.data(), o.data());
+    store(o, out + 3 * q);
   });
 }
 
@@ -272,15 +292,20 @@ Plan plan_for(const Shape& s, const int64_t* slot, int64_t slots) {
   return plan;
 }
 
-template <typename T>
-void backward_kernel(const Shape& s, const T* gridT, const int64_t* slot, int64_t slots, const T* rgb, const T* xy,
-                     const T* gout, T* grad_rgb, T* grad_xy, T* grad_gridT) {
+template <typename T, typename S>
+void backward_kernel(const Shape& s, const T* gridT, const int64_t* slot, int64_t slots, const S* rgb, const S* xy,
+                     const S* gout, S* grad_rgb, S* grad_xy, T* grad_gridT) {
   const int64_t cellsC = s.cells() * kCoefs;
   const Centres<T> centres(s);
   auto pixel = [&](const T* g, int64_t b, int64_t p, const Taps<T>& tx, const Taps<T>& ty, T* acc) {
     const int64_t q = b * s.P + p;
-    backward_pixel(s, g, rgb + 3 * q, tx, ty, gout + 3 * q, grad_rgb ? grad_rgb + 3 * q : nullptr,
-                   grad_xy ? grad_xy + 2 * q : nullptr, acc);
+    const auto c = load<T, 3>(rgb + 3 * q), go = load<T, 3>(gout + 3 * q);
+    std::array<T, 3> g_rgb;
+    std::array<T, 2> g_xy;
+    backward_pixel(s, g, c.data(), tx, ty, go.data(), grad_rgb ? g_rgb.data() : nullptr,
+                   grad_xy ? g_xy.data() : nullptr, acc);
+    if (grad_rgb) store(g_rgb, grad_rgb + 3 * q);
+    if (grad_xy) store(g_xy, grad_xy + 2 * q);
   };
   if (grad_gridT == nullptr) {  // the pixels' gradients only: any split
     for_all_pixels(s, centres, xy, [&](int64_t b, int64_t p, const Taps<T>& tx, const Taps<T>& ty) {
@@ -315,6 +340,12 @@ void backward_kernel(const Shape& s, const T* gridT, const int64_t* slot, int64_
   });
 }
 
+// The used grids, cell-major ((slots, L, GH, GW, 12)), in the arithmetic's type T.
+template <typename T>
+at::Tensor compute_grids(const at::Tensor& grids, const at::Tensor& used) {
+  return grids.index_select(0, used).permute({0, 2, 3, 4, 1}).to(c10::CppTypeToScalarType<T>::value).contiguous();
+}
+
 // The grids that grid_index uses, in increasing order, and each image's slot among them.
 std::tuple<at::Tensor, at::Tensor> used_grids(const at::Tensor& grid_index) {
   auto [used, inverse] = at::_unique(grid_index, /*sorted=*/true, /*return_inverse=*/true);
@@ -327,11 +358,13 @@ at::Tensor forward_cpu(const at::Tensor& grids, const at::Tensor& rgb, const at:
   auto out = at::empty({s.B, s.P, 3}, rgb.options());
   if (s.B * s.P == 0) return out;
   auto [used, slot] = used_grids(grid_index);
-  const auto gridT = grids.index_select(0, used).permute({0, 2, 3, 4, 1}).contiguous();
   const auto rgb_c = rgb.contiguous(), xy_c = xy.contiguous();
-  AT_DISPATCH_FLOATING_TYPES(rgb.scalar_type(), "bilagrid_forward_cpu", [&] {
-    forward_kernel<scalar_t>(s, gridT.data_ptr<scalar_t>(), slot.data_ptr<int64_t>(), rgb_c.data_ptr<scalar_t>(),
-                             s.centres ? nullptr : xy_c.data_ptr<scalar_t>(), out.data_ptr<scalar_t>());
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, rgb.scalar_type(), "bilagrid_forward_cpu", [&] {
+    using T = at::opmath_type<scalar_t>;
+    const auto gridT = compute_grids<T>(grids, used);
+    forward_kernel<T, scalar_t>(s, gridT.template data_ptr<T>(), slot.data_ptr<int64_t>(),
+                                rgb_c.data_ptr<scalar_t>(), s.centres ? nullptr : xy_c.data_ptr<scalar_t>(),
+                                out.data_ptr<scalar_t>());
   });
   return out;
 }
@@ -350,18 +383,22 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> backward_cpu(const at::Tensor& gr
   if (s.B * s.P == 0) return {grad_grids, grad_rgb, grad_xy};
   auto [used, slot] = used_grids(grid_index);
   const int64_t slots = used.size(0);
-  const auto gridT = grids.index_select(0, used).permute({0, 2, 3, 4, 1}).contiguous();
-  auto grad_gridT = output_mask[0] ? at::zeros_like(gridT) : gridT.new_empty(0);
   const auto rgb_c = rgb.contiguous(), xy_c = xy.contiguous();
   const auto gout_c = grad_output.to(rgb.scalar_type()).contiguous();
-  AT_DISPATCH_FLOATING_TYPES(rgb.scalar_type(), "bilagrid_backward_cpu", [&] {
-    backward_kernel<scalar_t>(s, gridT.data_ptr<scalar_t>(), slot.data_ptr<int64_t>(), slots,
-                              rgb_c.data_ptr<scalar_t>(), s.centres ? nullptr : xy_c.data_ptr<scalar_t>(),
-                              gout_c.data_ptr<scalar_t>(), output_mask[1] ? grad_rgb.data_ptr<scalar_t>() : nullptr,
-                              output_mask[2] ? grad_xy.data_ptr<scalar_t>() : nullptr,
-                              output_mask[0] ? grad_gridT.data_ptr<scalar_t>() : nullptr);
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, rgb.scalar_type(), "bilagrid_backward_cpu", [&] {
+    using T = at::opmath_type<scalar_t>;
+    const auto gridT = compute_grids<T>(grids, used);
+    // Summed in T; stored in the grids' type once, at the end.
+    auto grad_gridT = output_mask[0] ? at::zeros_like(gridT) : gridT.new_empty(0);
+    backward_kernel<T, scalar_t>(s, gridT.template data_ptr<T>(), slot.data_ptr<int64_t>(), slots,
+                                 rgb_c.data_ptr<scalar_t>(), s.centres ? nullptr : xy_c.data_ptr<scalar_t>(),
+                                 gout_c.data_ptr<scalar_t>(),
+                                 output_mask[1] ? grad_rgb.data_ptr<scalar_t>() : nullptr,
+                                 output_mask[2] ? grad_xy.data_ptr<scalar_t>() : nullptr,
+                                 output_mask[0] ? grad_gridT.template data_ptr<T>() : nullptr);
+    if (output_mask[0])
+      grad_grids.index_copy_(0, used, grad_gridT.permute({0, 4, 1, 2, 3}).to(grids.scalar_type()));
   });
-  if (output_mask[0]) grad_grids.index_copy_(0, used, grad_gridT.permute({0, 4, 1, 2, 3}));
   return {grad_grids, grad_rgb, grad_xy};
 }
 
