@@ -315,8 +315,11 @@ def test_errors_name_the_argument():
         bg.slice(grids, None, torch.rand(2, 5, 3), torch.tensor([0]))
     with pytest.raises(ValueError, match="xy must be"):
         bg.slice(grids, torch.rand(1, 5, 2), rgb, torch.tensor([0]))
-    with pytest.raises(IndexError, match=r"grid_idx must lie in \[0, 2\)"):
-        bg.slice(grids, None, rgb, torch.tensor([2]))
+    for backend in [p.values[0] for p in BACKENDS if not p.marks]:  # checked inside each op
+        with pytest.raises(IndexError, match=r"grid_index must lie in \[0, 2\)"):
+            bg.slice(grids, None, rgb, torch.tensor([2]), backend=backend)
+        with pytest.raises(IndexError, match=r"grid_index must lie in \[0, 2\)"):
+            bg.slice(grids, None, rgb, torch.tensor([-1]), backend=backend)
     with pytest.raises(TypeError, match="grid_idx must hold integers"):
         bg.slice(grids, None, rgb, torch.tensor([0.0]))
     with pytest.raises(TypeError, match="rgb is torch.float64 but the grids are torch.float32"):
@@ -337,8 +340,8 @@ def test_native_op_checks_its_arguments():
         op(grids, rgb, rgb.new_empty(0), torch.tensor([5]), 5, 6)
     with pytest.raises(ValueError, match="height \\* width"):
         op(grids, rgb, rgb.new_empty(0), torch.tensor([0]), 4, 6)
-    with pytest.raises(TypeError, match="float32 and float64"):
-        op(grids.half(), rgb.half(), rgb.new_empty(0), torch.tensor([0]), 5, 6)
+    with pytest.raises(TypeError, match="float32, float64, float16 and bfloat16"):
+        op(grids.int(), rgb.int(), rgb.new_empty(0), torch.tensor([0]), 5, 6)
     with pytest.raises(ValueError, match="no xy was given"):
         torch.ops.bilateral_slice.bilagrid_backward(rgb, grids, rgb, rgb.new_empty(0), torch.tensor([0]), 5, 6,
                                                     [False, False, True])
