@@ -38,6 +38,11 @@ def preprocess_depth(depth, rgb, max_iters=None):
     sum(w*s) / sum(w*m) over its 5x5 window, w = exp(-|dp|/8) * exp(-|dgrey|/8) (|dp| the
     Euclidean pixel offset, m the validity mask). Rounds stop when no hole is left, when a
     round fills nothing (holes no valid pixel can reach stay at s = 0), or at max_iters.
+
+    The images of a batch are independent: each gets the bits it gets in a call of its own
+    (a round that fills nothing in an image changes nothing there, and every hole's tap sum
+    is ordered alike, see HOLE_BLOCK), so the training step preprocesses both views of its
+    pairs in one call.
     """
     if depth.dim() != 4 or depth.shape[1] != 1:
         raise ValueError(f"preprocess_depth: depth must be (B, 1, H, W), got {tuple(depth.shape)}")

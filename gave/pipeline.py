@@ -36,14 +36,21 @@ class Registration(nn.Module):
         self.amp = amp  # bfloat16 autocast of the encoder (training's --amp, CUDA)
 
     def features(self, rgb, depth):
-        d = preprocess_depth(depth, rgb)
+        return self._encode(rgb, preprocess_depth(depth, rgb))
+
+    def _encode(self, rgb, preprocessed_depth):
         with torch.autocast(rgb.device.type, dtype=torch.bfloat16, enabled=self.amp):
-            f = self.encoder(rgb, d)
+            f = self.encoder(rgb, preprocessed_depth)
         return f.float()
 
     def forward(self, rgb0, depth0, rgb1, depth1, K, Rt_gt=None, supervised=False, alignment="train",
                 generator=None, features=None):
-        f0, f1 = features if features is not None else (self.features(rgb0, depth0), self.features(rgb1, depth1))
+        if features is None:
+            # Both views' depth in one call (its rounds and checks once, the same bits as a
+            # call a view); the encoder still sees one view a call, for BatchNorm's statistics.
+            d0, d1 = preprocess_depth(torch.cat([depth0, depth1]), torch.cat([rgb0, rgb1])).chunk(2)
+            features = self._encode(rgb0, d0), self._encode(rgb1, d1)
+        f0, f1 = features
         p0, p1 = backproject(depth0, K), backproject(depth1, K)
         i0, i1, w = correspondences(f0, f1, depth0[:, 0] > 0, depth1[:, 0] > 0, self.top)
         P, Q = _gather(p0, i0), _gather(p1, i1)

@@ -278,3 +278,46 @@ def test_max_pool_3x3_gives_max_pool2d_s_values_and_gradient(shape):
     torch.testing.assert_close(torch.autograd.grad(out.sum(), x)[0],
                                torch.autograd.grad(F.max_pool2d(x, 3, stride=1, padding=1).sum(), x)[0],
                                rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("H, W", [(36, 48), (13, 21)])
+def test_a_batch_gives_each_image_the_bits_of_a_call_of_its_own(H, W, dtype):
+    """Images that finish in different rounds (no holes, a few, most, none fillable), so
+    that the batch runs rounds some of its images would have stopped before; image sizes
+    whose pixel count is and is not a multiple of HOLE_BLOCK."""
+    g = torch.Generator().manual_seed(H * W)
+    B = 4
+    depth = torch.rand(B, 1, H, W, generator=g, dtype=dtype) * 4 + 0.2
+    for b, holes in enumerate((0.0, 0.1, 0.8)):
+        depth[b][torch.rand(1, H, W, generator=g) < holes] = 0
+    depth[2, :, : H // 2, : W // 2] = 0
+    depth[3] = 0
+    rgb = torch.rand(B, 3, H, W, generator=g, dtype=dtype) * 2 - 1
+    batch = preprocess_depth(depth, rgb)
+    for b in range(B):
+        assert torch.equal(batch[b:b + 1], preprocess_depth(depth[b:b + 1], rgb[b:b + 1])), f"image {b}"
+    halves = [preprocess_depth(depth[i:i + 2], rgb[i:i + 2]) for i in (0, 2)]
+    assert torch.equal(batch, torch.cat(halves))
+
+
+def test_the_registration_step_preprocesses_both_views_in_one_call(monkeypatch):
+    import gave.pipeline
+    from gave.pipeline import Registration
+
+    calls = []
+    real = gave.pipeline.preprocess_depth
+    monkeypatch.setattr(gave.pipeline, "preprocess_depth", lambda d, r: calls.append(len(d)) or real(d, r))
+    torch.manual_seed(0)
+    model = Registration(GAVEEncoder(fusion="llt")).eval()
+    g = torch.Generator().manual_seed(1)
+    rgb = torch.rand(4, 3, 24, 24, generator=g) * 2 - 1
+    depth = torch.rand(4, 1, 24, 24, generator=g) * 3 + 0.5
+    depth[:, :, 4:9, 6:12] = 0
+    K = torch.tensor([[[30.0, 0, 12], [0, 30.0, 12], [0, 0, 1]]]).expand(2, 3, 3)
+    out = model(rgb[:2], depth[:2], rgb[2:], depth[2:], K, generator=torch.Generator().manual_seed(2))
+    assert calls == [4]  # the two views of two pairs
+    each = (model.features(rgb[:2], depth[:2]), model.features(rgb[2:], depth[2:]))
+    again = model(rgb[:2], depth[:2], rgb[2:], depth[2:], K, generator=torch.Generator().manual_seed(2),
+                  features=each)
+    assert torch.equal(out["Rt"], again["Rt"])
