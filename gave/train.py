@@ -29,7 +29,7 @@ from tqdm import tqdm
 from .checkpoint import (LAST, CheckpointError, build_model, checkpoint_config, load_checkpoint, pick_device,
                          remove_stale_temporaries, save_atomic, training_checkpoint)
 from .config import RESUMABLE, ConfigError, add_arguments, config_from, given_values
-from .data import InMemory, build_dataset
+from .data import InMemory, build_dataset, loader_workers
 from .errors import add_debug_flag, first_line, reported
 from .run_folder import owned
 
@@ -154,9 +154,8 @@ def batches(dataset, config, world, rank, start_step):
         epoch, skip = divmod(step, per_epoch)
         sampler.set_epoch(epoch)
         order = list(sampler)[skip * config.batch_size:per_epoch * config.batch_size]
-        workers = 0 if isinstance(dataset, InMemory) else config.workers  # nothing left to load
-        loader = DataLoader(dataset, config.batch_size, sampler=order, num_workers=workers,
-                            drop_last=True, persistent_workers=False)
+        loader = DataLoader(dataset, config.batch_size, sampler=order,
+                            num_workers=loader_workers(dataset, config.workers), drop_last=True, persistent_workers=False)
         for batch in loader:
             yield step, batch
             step += 1

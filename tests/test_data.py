@@ -11,11 +11,13 @@ import torch
 from PIL import Image
 
 from gave.config import DataConfig
-from gave.data import DataError, FramePairs, InMemory, SyntheticPairs, build_dataset, scannet, threedmatch, tum
+from gave.data import (DataError, FramePairs, InMemory, SyntheticPairs, build_dataset, loader_workers, scannet,
+                       threedmatch, tum)
 from gave.data.pairs import resize_crop
 from gave.data.readers import quaternion_matrix
 from gave.geometry import backproject, project, transform
 from gave.metrics import rotation_error
+from tests.conftest import NO_CUDA
 
 K_FIX = np.array([[60.0, 0, 40.0], [0, 60.0, 30.0], [0, 0, 1]])
 
@@ -267,6 +269,47 @@ def test_in_memory_copy_holds_the_same_pairs(workers):
         assert a.keys() == b.keys()
         for k in a:
             assert torch.equal(a[k], b[k]) if torch.is_tensor(a[k]) else a[k] == b[k]
+
+
+def test_pairs_made_on_a_gpu_or_held_in_memory_load_without_worker_processes(monkeypatch):
+    import gave.train
+
+    class OnGPU(torch.utils.data.Dataset):  # stands for SyntheticPairs(device="cuda"): touches no device
+        device = torch.device("cuda")
+
+        def __len__(self):
+            return 4
+
+        def __getitem__(self, i):
+            return {"x": torch.tensor(i)}
+
+    cpu = SyntheticPairs(1, 4, 16)
+    assert [loader_workers(d, 3) for d in (cpu, OnGPU(), InMemory(OnGPU(), workers=3, progress=False))] == [3, 0, 0]
+    made = []
+    real = gave.train.DataLoader
+    monkeypatch.setattr(gave.train, "DataLoader", lambda *a, **kw: made.append(kw["num_workers"]) or real(*a, **kw))
+    from gave.config import TrainConfig
+
+    next(gave.train.batches(OnGPU(), TrainConfig(batch_size=2, workers=3), 1, 0, 0))
+    assert made == [0]
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason=NO_CUDA)
+def test_synthetic_pairs_ray_cast_on_cuda_agree_with_the_cpu():
+    """The same scenes, cameras and noise (NumPy's, on the CPU); the casting's rounding may
+    move a pixel across a hole threshold or a millimetre step of the depth."""
+    cpu, gpu = SyntheticPairs(2, 2, 48, seed=3), SyntheticPairs(2, 2, 48, seed=3, device="cuda")
+    for i in range(len(cpu)):
+        a, b = cpu[i], gpu[i]
+        assert all(b[k].device.type == "cuda" for k in b if torch.is_tensor(b[k]))
+        assert torch.equal(a["K"], b["K"].cpu()) and torch.equal(a["Rt"], b["Rt"].cpu())
+        for view in "01":
+            torch.testing.assert_close(b["rgb" + view].cpu(), a["rgb" + view], rtol=0, atol=1e-4)
+            da, db = a["depth" + view], b["depth" + view].cpu()
+            both = (da > 0) & (db > 0)
+            assert ((da > 0) != (db > 0)).float().mean() < 0.005
+            assert (da[both] - db[both]).abs().max() <= 1e-3 + 1e-6
 
 
 def test_synthetic_motion_holes_and_geometry():

@@ -2,7 +2,7 @@
 RGB-D, the embedded synthetic dataset, and `build_dataset`, the one entry point that
 training and evaluation use."""
 
-from .cache import InMemory
+from .cache import InMemory, loader_workers
 from .io import DataError, Frame
 from .pairs import DEFAULT_SIZE, DEFAULT_SPACING, FramePairs
 from .readers import scannet, threedmatch, tum
@@ -58,4 +58,4 @@ def build_dataset(data, seed=0, full_resolution=False):
 
 
 __all__ = ["DATASETS", "DataError", "Frame", "FramePairs", "InMemory", "SyntheticPairs", "build_dataset",
-           "frame_range", "scannet", "threedmatch", "tum"]
+           "frame_range", "loader_workers", "scannet", "threedmatch", "tum"]

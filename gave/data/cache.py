@@ -7,9 +7,17 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 
+def loader_workers(dataset, workers):
+    """The loader processes to read `dataset` with: `workers`, but none for pairs already in
+    memory or made on a GPU (SyntheticPairs(device=...): CUDA is the training process's)."""
+    if isinstance(dataset, InMemory) or getattr(dataset, "device", torch.device("cpu")).type != "cpu":
+        return 0
+    return workers
+
+
 class InMemory(Dataset):
     def __init__(self, dataset, workers=0, progress=True, desc="loading pairs"):
-        loader = DataLoader(dataset, batch_size=None, shuffle=False, num_workers=workers)
+        loader = DataLoader(dataset, batch_size=None, shuffle=False, num_workers=loader_workers(dataset, workers))
         self.items = [_owned(item) for item in tqdm(loader, total=len(dataset), desc=desc, unit="pair",
                                                     disable=not progress, dynamic_ncols=True)]
 

@@ -7,6 +7,10 @@ Geometry: a room (an axis-aligned box seen from inside) and oriented boxes (yaw 
 standing on the floor, on each other or flat on the walls. World frame z up; cameras
 x right, y down, z forward; poses are camera-to-world. Shading is Lambertian (view
 independent, as the photometric loss assumes) from point lights plus ambient light.
+
+The ray casting and shading run on the dataset's device (SyntheticPairs(device=...)); the
+scene, the cameras and the sensor's noise and holes are drawn on the CPU by NumPy, so a
+device changes only the rounding of the casting (the CPU gives the bits it always gave).
 """
 
 import math
@@ -62,8 +66,19 @@ class Scene:
         self.light_power = torch.tensor(rng.uniform(0.6, 1.0, n_lights), dtype=torch.float32)
         self.ambient = float(rng.uniform(0.25, 0.4))
 
+    def to(self, device):
+        """This scene with its tensors on `device` (itself where they are there already)."""
+        device = torch.device(device)
+        if self.centre.device == device:
+            return self
+        moved = object.__new__(Scene)
+        moved.__dict__ = {k: v.to(device) if torch.is_tensor(v) else v for k, v in self.__dict__.items()}
+        moved.texture = {k: v.to(device) for k, v in self.texture.items()}
+        return moved
+
     def inside_furniture(self, p, margin=0.3):
-        local = torch.einsum("nji,nj->ni", self.rot[1:], torch.as_tensor(p, dtype=torch.float32) - self.centre[1:])
+        p = torch.as_tensor(p, dtype=torch.float32, device=self.centre.device)
+        local = torch.einsum("nji,nj->ni", self.rot[1:], p - self.centre[1:])
         return bool(((local.abs() < self.half[1:] + margin).all(-1)).any())
 
     def cast(self, origin, dirs):
@@ -82,11 +97,11 @@ class Scene:
         t = torch.where(t > 1e-4, t, torch.full_like(t, float("inf")))
         t_best, box = t.min(-1)
         axis = torch.where(box == 0, axis_out.gather(1, box[:, None])[:, 0], axis_in.gather(1, box[:, None])[:, 0])
-        d_box = d[torch.arange(len(box)), box]  # (R, 3)
+        d_box = d[torch.arange(len(box), device=box.device), box]  # (R, 3)
         local = o[box] + t_best[:, None] * d_box
         sign = -torch.sign(d_box.gather(1, axis[:, None])[:, 0])  # the normal faces the ray
         face = axis * 2 + (sign > 0).long()
-        others = torch.tensor([[1, 2], [0, 2], [0, 1]])[axis]
+        others = torch.tensor([[1, 2], [0, 2], [0, 1]], device=axis.device)[axis]
         uv = local.gather(1, others)
         n_local = torch.zeros_like(local).scatter_(1, axis[:, None], sign[:, None])
         normal = torch.einsum("rij,rj->ri", self.rot[box], n_local)
@@ -157,16 +172,17 @@ def axis_angle(axis, angle):
 
 def ray_cast(scene, pose, K, size):
     """RGB (3, H, W) in [0, 1], true depth (H, W) in metres (inf where nothing is hit)
-    and the cosine between the ray and the surface normal."""
+    and the cosine between the ray and the surface normal, on the scene's device."""
     ss = SUPERSAMPLE
-    offs = (torch.arange(ss, dtype=torch.float32) + 0.5) / ss
-    ys = (torch.arange(size, dtype=torch.float32)[:, None] + offs[None]).reshape(-1)
+    device = scene.centre.device
+    offs = (torch.arange(ss, dtype=torch.float32, device=device) + 0.5) / ss
+    ys = (torch.arange(size, dtype=torch.float32, device=device)[:, None] + offs[None]).reshape(-1)
     xs = ys.clone()
     v, u = torch.meshgrid(ys, xs, indexing="ij")
-    Kinv = torch.tensor(np.linalg.inv(K), dtype=torch.float32)
+    Kinv = torch.tensor(np.linalg.inv(K), dtype=torch.float32, device=device)
     rays = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3) @ Kinv.T  # camera z = 1
-    R = torch.tensor(pose[:3, :3], dtype=torch.float32)
-    eye = torch.tensor(pose[:3, 3], dtype=torch.float32)
+    R = torch.tensor(pose[:3, :3], dtype=torch.float32, device=device)
+    eye = torch.tensor(pose[:3, 3], dtype=torch.float32, device=device)
     dirs = rays @ R.T
     t, box, face, uv, normal = scene.cast(eye, dirs)
     point = eye + t[:, None] * dirs
@@ -181,9 +197,9 @@ def ray_cast(scene, pose, K, size):
 def sensor_depth(depth, cos, rng):
     """Kinect-like measurement: axial noise growing with depth (Nguyen et al. 2012), mm
     quantisation, holes at grazing angles, at depth edges, beyond the range, in a few
-    blobs and at scattered pixels. 0 = no measurement."""
-    d = depth.numpy().astype(np.float64)
-    valid = np.isfinite(d) & (d < MAX_RANGE_M) & (cos.numpy() > 0.15)
+    blobs and at scattered pixels. 0 = no measurement. (On the CPU: NumPy draws the noise.)"""
+    d = depth.cpu().numpy().astype(np.float64)
+    valid = np.isfinite(d) & (d < MAX_RANGE_M) & (cos.cpu().numpy() > 0.15)
     d = np.where(np.isfinite(d), d, 0.0)
     sigma = 0.0012 + 0.0019 * np.square(np.clip(d - 0.4, 0, None))
     noisy = np.round((d + rng.normal(0, 1, d.shape) * sigma) * 1000) / 1000
@@ -230,15 +246,17 @@ SPLITS = ("train", "test")
 class SyntheticPairs(torch.utils.data.Dataset):
     """`scenes` procedurally generated rooms, `pairs_per_scene` RGB-D pairs in each; items
     as gave.data.pairs.make_item returns them. split "train" and "test" draw from
-    disjoint seed ranges (held-out scenes)."""
+    disjoint seed ranges (held-out scenes). device: where the pairs are ray-cast and held
+    (a GPU's pairs load in the training process: no loader workers)."""
 
-    def __init__(self, scenes=64, pairs_per_scene=8, size=128, seed=0, split="train"):
+    def __init__(self, scenes=64, pairs_per_scene=8, size=128, seed=0, split="train", device="cpu"):
         if split not in SPLITS:
             raise ValueError(f"SyntheticPairs: split must be one of {SPLITS}, got {split!r}")
         if scenes < 1 or pairs_per_scene < 1:
             raise ValueError("SyntheticPairs: scenes and pairs_per_scene must be >= 1")
         self.scenes, self.pairs_per_scene, self.size = scenes, pairs_per_scene, size
         self.seed = seed + (TEST_SEED_OFFSET if split == "test" else 0)
+        self.device = torch.device(device)
 
     def __len__(self):
         return self.scenes * self.pairs_per_scene
@@ -247,14 +265,16 @@ class SyntheticPairs(torch.utils.data.Dataset):
         if not 0 <= i < len(self):
             raise IndexError(i)
         scene_id, pair_id = divmod(i, self.pairs_per_scene)
-        scene = Scene(np.random.default_rng([self.seed, scene_id]))
+        scene = Scene(np.random.default_rng([self.seed, scene_id])).to(self.device)
         rng = np.random.default_rng([self.seed, scene_id, pair_id + 1])
         K = intrinsics(self.size)
         poses, views = _camera_pair(scene, rng, K, self.size)
         rgbs, depths = [], []
         for colour, depth, cos in views:
             gain = rng.uniform(0.93, 1.07)
-            rgb = (colour * gain + torch.tensor(rng.normal(0, 0.01, colour.shape), dtype=torch.float32)).clamp(0, 1)
+            noise = torch.tensor(rng.normal(0, 0.01, colour.shape), dtype=torch.float32, device=self.device)
+            rgb = (colour * gain + noise).clamp(0, 1)
             rgbs.append(rgb * 2 - 1)
-            depths.append(sensor_depth(depth, cos, rng)[None])
-        return make_item(rgbs, depths, K, poses, f"synthetic-{self.seed}-{scene_id}-{pair_id}")
+            depths.append(sensor_depth(depth, cos, rng)[None].to(self.device))
+        item = make_item(rgbs, depths, K, poses, f"synthetic-{self.seed}-{scene_id}-{pair_id}")
+        return {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in item.items()}
