@@ -38,6 +38,18 @@ def _step_generator(config, step, rank):
     return torch.Generator().manual_seed(config.seed * 1_000_003 + step * 7919 + rank)
 
 
+def make_optimiser(model, config, device, state=None):
+    """Adam with the config's settings: fused (one kernel for all parameters) on CUDA, torch's
+    default implementation elsewhere. state: an optimiser state to continue (a checkpoint's);
+    the implementation stays this device's, not that of the run that saved it."""
+    fused = True if torch.device(device).type == "cuda" else None
+    optimiser = torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps, weight_decay=config.weight_decay,
+                                 fused=fused)
+    if state is not None:  # (the saved groups' flag decides where the loaded state goes: set it first)
+        optimiser.load_state_dict(dict(state, param_groups=[dict(g, fused=fused) for g in state["param_groups"]]))
+    return optimiser
+
+
 def training_step(net, optimiser, batch, config, step, rank=0):
     """One optimisation step on a batch already on the device (bench train times this very
     function); returns the model's output dict."""
@@ -206,13 +218,12 @@ def _train(config, progress, dataset, checkpoint):
                               f"again there, or choose another --out")
     torch.manual_seed(config.seed)  # the same initial weights on every rank
     model = build_model(config).to(device)
-    optimiser = torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps,
-                                 weight_decay=config.weight_decay)
+    optimiser = make_optimiser(model, config, device)
     step = 0
     if ckpt is not None:
         try:
             model.load_state_dict(ckpt["model"])
-            optimiser.load_state_dict(ckpt["optimizer"])
+            optimiser = make_optimiser(model, config, device, ckpt["optimizer"])
         except (KeyError, RuntimeError, ValueError) as e:
             raise CheckpointError(f"{last}: does not resume this model and optimiser ({first_line(e)})") from e
         step = ckpt["step"]

@@ -289,3 +289,65 @@ def test_pairs_without_valid_depth_are_data_errors_naming_the_frames(tmp_path):
         pairs[0]
     with pytest.raises(DataError, match="none of its 2 pairs has enough valid depth"):
         FramePairs([frames], spacing=1, size=32, skip_invalid=True)
+
+
+def _tiny_model_and_batch():
+    from gave.checkpoint import build_model
+    from gave.data import SyntheticPairs
+
+    config = TrainConfig(**TINY, steps=3, out="unused")
+    torch.manual_seed(config.seed)
+    model = build_model(config).train()
+    batch = torch.utils.data.default_collate([SyntheticPairs(1, 2, 32)[i] for i in range(2)])
+    return config, model, batch
+
+
+def test_the_optimiser_is_adam_with_the_configs_settings_fused_only_on_cuda():
+    config, model, _ = _tiny_model_and_batch()
+    cpu = train_mod.make_optimiser(model, config, torch.device("cpu"))
+    group = cpu.param_groups[0]
+    assert isinstance(cpu, torch.optim.Adam) and group["fused"] is None and group["foreach"] is None
+    assert (group["lr"], group["eps"], group["weight_decay"]) == (config.lr, config.eps, config.weight_decay)
+    # The choice by device name (torch also runs fused Adam on CPU parameters).
+    cuda = train_mod.make_optimiser(model, config, "cuda")
+    assert cuda.param_groups[0]["fused"] is True
+    for p in model.parameters():
+        p.grad = torch.ones_like(p)
+    cuda.step()
+    # A state saved by a fused run continues with this device's implementation.
+    resumed = train_mod.make_optimiser(model, config, "cpu", cuda.state_dict())
+    assert resumed.param_groups[0]["fused"] is None
+    p = next(model.parameters())
+    assert torch.equal(resumed.state[p]["exp_avg"], cuda.state[p]["exp_avg"])
+
+
+def test_training_steps_from_the_same_seed_give_the_same_losses_and_weights():
+    runs = []
+    for _ in range(2):
+        config, model, batch = _tiny_model_and_batch()
+        optimiser = train_mod.make_optimiser(model, config, "cpu")
+        losses = [train_mod.training_step(model, optimiser, batch, config, step)["loss"].item() for step in range(3)]
+        runs.append((losses, model.state_dict()))
+    (a, wa), (b, wb) = runs
+    assert a == b and len(set(a)) == 3  # (three different steps)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device visible (CI has no GPU)")
+def test_fused_adam_on_cuda_follows_the_default_implementation():
+    config, model, _ = _tiny_model_and_batch()
+    assert train_mod.make_optimiser(model.cuda(), config, "cuda").param_groups[0]["fused"] is True
+    params = [torch.nn.Parameter(torch.randn(1000, device="cuda")) for _ in range(3)]
+    copies = [torch.nn.Parameter(p.detach().clone()) for p in params]
+    fused = torch.optim.Adam(params, lr=config.lr, eps=config.eps, weight_decay=config.weight_decay, fused=True)
+    plain = torch.optim.Adam(copies, lr=config.lr, eps=config.eps, weight_decay=config.weight_decay)
+    g = torch.Generator(device="cuda").manual_seed(0)
+    for _ in range(5):
+        for p, q in zip(params, copies):
+            p.grad = torch.randn(p.shape, device="cuda", generator=g)
+            q.grad = p.grad.clone()
+        fused.step()
+        plain.step()
+    for p, q in zip(params, copies):
+        torch.testing.assert_close(p, q, rtol=1e-6, atol=1e-7)
