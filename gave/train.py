@@ -29,13 +29,25 @@ from tqdm import tqdm
 from .checkpoint import (LAST, CheckpointError, build_model, checkpoint_config, load_checkpoint, pick_device,
                          remove_stale_temporaries, save_atomic, training_checkpoint)
 from .config import RESUMABLE, ConfigError, add_arguments, config_from, given_values
-from .data import InMemory, build_dataset
+from .data import InMemory, build_dataset, loader_workers
 from .errors import add_debug_flag, first_line, reported
 from .run_folder import owned
 
 def _step_generator(config, step, rank):
     # The alignment's random subsets depend only on (seed, step, rank): resumable exactly.
     return torch.Generator().manual_seed(config.seed * 1_000_003 + step * 7919 + rank)
+
+
+def make_optimiser(model, config, device, state=None):
+    """Adam with the config's settings: fused (one kernel for all parameters) on CUDA, torch's
+    default implementation elsewhere. state: an optimiser state to continue (a checkpoint's);
+    the implementation stays this device's, not that of the run that saved it."""
+    fused = True if torch.device(device).type == "cuda" else None
+    optimiser = torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps, weight_decay=config.weight_decay,
+                                 fused=fused)
+    if state is not None:  # (the saved groups' flag decides where the loaded state goes: set it first)
+        optimiser.load_state_dict(dict(state, param_groups=[dict(g, fused=fused) for g in state["param_groups"]]))
+    return optimiser
 
 
 def training_step(net, optimiser, batch, config, step, rank=0):
@@ -154,9 +166,8 @@ def batches(dataset, config, world, rank, start_step):
         epoch, skip = divmod(step, per_epoch)
         sampler.set_epoch(epoch)
         order = list(sampler)[skip * config.batch_size:per_epoch * config.batch_size]
-        workers = 0 if isinstance(dataset, InMemory) else config.workers  # nothing left to load
-        loader = DataLoader(dataset, config.batch_size, sampler=order, num_workers=workers,
-                            drop_last=True, persistent_workers=False)
+        loader = DataLoader(dataset, config.batch_size, sampler=order,
+                            num_workers=loader_workers(dataset, config.workers), drop_last=True, persistent_workers=False)
         for batch in loader:
             yield step, batch
             step += 1
@@ -207,13 +218,12 @@ def _train(config, progress, dataset, checkpoint):
                               f"again there, or choose another --out")
     torch.manual_seed(config.seed)  # the same initial weights on every rank
     model = build_model(config).to(device)
-    optimiser = torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps,
-                                 weight_decay=config.weight_decay)
+    optimiser = make_optimiser(model, config, device)
     step = 0
     if ckpt is not None:
         try:
             model.load_state_dict(ckpt["model"])
-            optimiser.load_state_dict(ckpt["optimizer"])
+            optimiser = make_optimiser(model, config, device, ckpt["optimizer"])
         except (KeyError, RuntimeError, ValueError) as e:
             raise CheckpointError(f"{last}: does not resume this model and optimiser ({first_line(e)})") from e
         step = ckpt["step"]
