@@ -43,27 +43,54 @@ def require_file(path):
     return path
 
 
+# How each PIL mode of a colour image becomes 8-bit RGB. PIL's convert("RGB") is exact for
+# these (palette looked up, alpha and padding dropped, grey repeated):
+EIGHT_BIT_MODES = ("1", "L", "LA", "P", "PA", "RGB", "RGBA", "RGBX", "CMYK", "YCbCr")
+# 16-bit grey (a 16-bit PNG; PIL's "I" is how older Pillows open one): convert("RGB") would
+# clip every value above 255 to white, so these are scaled from 0..65535 to 0..255 instead.
+SIXTEEN_BIT_MODES = ("I;16", "I;16L", "I;16B", "I;16N", "I")
+# Any other mode ("F": floats of no fixed range, "I;32", "LAB", "HSV") is refused by name.
+
+
+def _sixteen_bit(im, path, what):
+    """The values of a 16-bit grey image as uint16 (refused where mode I holds values
+    outside 0..65535, which no 16-bit file does)."""
+    raw = np.asarray(im)
+    if raw.size and (raw.min() < 0 or raw.max() > 65535):
+        raise DataError(f"{what} {path}: PIL mode {im.mode} with values {raw.min()}..{raw.max()}, outside the "
+                        f"0..65535 of a 16-bit image")
+    return raw.astype(np.uint16)
+
+
 def read_color(path):
-    """(H, W, 3) uint8 RGB."""
+    """(H, W, 3) uint8 RGB, from any mode of EIGHT_BIT_MODES or SIXTEEN_BIT_MODES."""
     require_file(path)
     try:
         with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
+            if im.mode in EIGHT_BIT_MODES:
+                return np.asarray(im.convert("RGB"))
+            if im.mode not in SIXTEEN_BIT_MODES:
+                raise DataError(f"colour image {path}: PIL mode {im.mode!r} is not one this reads (8-bit "
+                                f"{', '.join(EIGHT_BIT_MODES)}, or 16-bit grey); save it as 8-bit RGB")
+            grey = _sixteen_bit(im, path, "colour image")
     except (UnidentifiedImageError, OSError) as e:
         raise DataError(f"unreadable colour image {path}: {e}") from e
+    grey = ((grey.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)  # rounded to the nearest
+    return np.repeat(grey[..., None], 3, axis=2)
 
 
 def read_depth(path, scale):
-    """(H, W) float32 metres, 0 where the sensor gave no measurement."""
+    """(H, W) float32 metres, 0 where the sensor gave no measurement; from a 16-bit grey
+    image (SIXTEEN_BIT_MODES, either byte order)."""
     require_file(path)
     try:
         with Image.open(path) as im:
-            raw = np.asarray(im)
+            if im.mode not in SIXTEEN_BIT_MODES:
+                raise DataError(f"depth image {path}: expected a single-channel 16-bit PNG, got PIL mode "
+                                f"{im.mode!r} (size {im.size[0]}x{im.size[1]})")
+            raw = _sixteen_bit(im, path, "depth image")
     except (UnidentifiedImageError, OSError) as e:
         raise DataError(f"unreadable depth image {path}: {e}") from e
-    if raw.ndim != 2 or raw.dtype not in (np.uint16, np.int32):
-        raise DataError(f"depth image {path}: expected a single-channel 16-bit PNG, got "
-                        f"dtype {raw.dtype} and shape {raw.shape}")
     return raw.astype(np.float32) / np.float32(scale)
 
 

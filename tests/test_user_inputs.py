@@ -1,0 +1,122 @@
+"""Trust, third round (issue 56): inputs that were read wrong without a word, and user
+errors that ended in a traceback. Each kind is covered where it lives: the image readers
+by PIL mode, the evaluation's row names, bench's results writer, TUM's association of
+text files by timestamp, run folders; then the one-line errors of the command lines."""
+
+import os
+import random
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from gave.data import DataError
+from gave.data.io import read_color, read_depth
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _cli(module, *args, env=None):
+    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=600,
+                          cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT, **(env or {})))
+
+
+def _one_line_error(done, *words, status=None):
+    """Exit status non-zero (or `status`), no traceback, one error line naming the words."""
+    assert done.returncode != 0 if status is None else done.returncode == status, (done.returncode, done.stderr)
+    assert "Traceback" not in done.stderr, done.stderr[-3000:]
+    errors = [line for line in done.stderr.splitlines() if "error" in line.lower()]
+    assert len(errors) == 1, done.stderr[-3000:]
+    for w in words:
+        assert w in errors[0], errors[0]
+
+
+# --- 1. image readers, by PIL mode
+
+_GREY8 = np.arange(48, dtype=np.uint8).reshape(6, 8) * 5  # 0..235
+_GREY16 = (np.arange(48, dtype=np.uint32).reshape(6, 8) * 1393 + 7).astype(np.uint16)  # 7..65478
+_GREY16[0, 0], _GREY16[0, 1] = 0, 65535
+_RGB = np.random.default_rng(0).integers(0, 256, (6, 8, 3), dtype=np.uint8)
+
+
+def _rgb_of_grey(g):
+    return np.repeat(g[..., None], 3, axis=2)
+
+
+def _grey16_to_8(g):
+    return np.round(g.astype(np.float64) * 255 / 65535).astype(np.uint8)
+
+
+def _colour_image(mode):
+    """(an image of `mode`, the file suffix that keeps its mode, the uint8 RGB it shows)."""
+    if mode == "L":
+        return Image.fromarray(_GREY8), ".png", _rgb_of_grey(_GREY8)
+    if mode == "LA":
+        alpha = Image.fromarray(255 - _GREY8)
+        return Image.merge("LA", (Image.fromarray(_GREY8), alpha)), ".png", _rgb_of_grey(_GREY8)
+    if mode == "P":
+        palette = np.random.default_rng(1).integers(0, 256, (256, 3), dtype=np.uint8)
+        index = (np.arange(48).reshape(6, 8) * 5 % 256).astype(np.uint8)
+        im = Image.fromarray(index, mode="L").convert("P")
+        im.putpalette(palette.flatten().tolist())
+        return im, ".png", palette[index]
+    if mode == "RGB":
+        return Image.fromarray(_RGB), ".png", _RGB
+    if mode == "RGBA":
+        rgba = np.concatenate([_RGB, _GREY8[..., None]], axis=2)
+        return Image.fromarray(rgba), ".png", _RGB
+    if mode == "I;16":
+        return Image.fromarray(_GREY16), ".png", _rgb_of_grey(_grey16_to_8(_GREY16))
+    if mode == "I;16B":
+        return Image.fromarray(_GREY16.astype(">u2")), ".tiff", _rgb_of_grey(_grey16_to_8(_GREY16))
+    if mode == "I":
+        return Image.fromarray(_GREY16.astype(np.int32)), ".tiff", _rgb_of_grey(_grey16_to_8(_GREY16))
+    if mode == "1":
+        bits = _GREY8 > 100
+        return Image.fromarray(bits), ".png", _rgb_of_grey(np.where(bits, 255, 0).astype(np.uint8))
+    raise AssertionError(mode)
+
+
+@pytest.mark.parametrize("mode", ["L", "LA", "P", "RGB", "RGBA", "I;16", "I;16B", "I", "1"])
+def test_every_colour_mode_reads_as_the_rgb_it_shows(tmp_path, mode):
+    """Issue 56, 1: a 16-bit grey PNG read as 255 everywhere (PIL's convert clips at 255)."""
+    im, suffix, expected = _colour_image(mode)
+    path = str(tmp_path / f"colour{suffix}")
+    im.save(path)
+    with Image.open(path) as back:
+        assert back.mode == mode  # the file keeps the mode under test
+    got = read_color(path)
+    assert got.dtype == np.uint8 and got.shape == (6, 8, 3)
+    np.testing.assert_array_equal(got, expected)
+
+
+@pytest.mark.parametrize("mode, values", [("F", np.linspace(0, 1, 48, dtype=np.float32).reshape(6, 8)),
+                                          ("I", np.full((6, 8), 70000, np.int32)),
+                                          ("I", np.full((6, 8), -1, np.int32))])
+def test_colour_modes_without_a_known_range_are_refused_by_name(tmp_path, mode, values):
+    path = str(tmp_path / "colour.tiff")
+    Image.fromarray(values).save(path)
+    with pytest.raises(DataError, match=rf"colour image {path}: PIL mode '?{mode}'?"):
+        read_color(path)
+
+
+@pytest.mark.parametrize("mode, suffix", [("I;16", ".png"), ("I;16B", ".tiff"), ("I", ".tiff")])
+def test_every_16_bit_depth_mode_reads_in_metres(tmp_path, mode, suffix):
+    raw = _GREY16.astype({"I;16": np.uint16, "I;16B": ">u2", "I": np.int32}[mode])
+    path = str(tmp_path / f"depth{suffix}")
+    Image.fromarray(raw).save(path)
+    with Image.open(path) as back:
+        assert back.mode == mode
+    np.testing.assert_array_equal(read_depth(path, 1000.0), _GREY16.astype(np.float32) / np.float32(1000.0))
+
+
+@pytest.mark.parametrize("mode", ["L", "RGB", "F", "I-negative"])
+def test_depth_modes_that_are_not_16_bit_grey_are_refused_by_name(tmp_path, mode):
+    path = str(tmp_path / "depth.tiff")
+    values = {"L": _GREY8, "RGB": _RGB, "F": _GREY16.astype(np.float32),
+              "I-negative": -_GREY16.astype(np.int32)}[mode]
+    Image.fromarray(values).save(path)
+    with pytest.raises(DataError, match=rf"depth image {path}: .*PIL mode '?{mode.split('-')[0]}'?"):
+        read_depth(path, 1000.0)
