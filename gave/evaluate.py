@@ -294,21 +294,31 @@ def checkpoint_rows(specs):
 
 def methods_for(checkpoints, baselines, device, alignment="boost", backend="auto", seed=0, open3d_resolution="eval"):
     """{row name: method} of checkpoints ({name: path}) and baselines (names of BASELINES);
-    an Open3D baseline at the frames' own resolution gets the row "NAME (full resolution)"."""
+    an Open3D baseline at the frames' own resolution gets the row "NAME (full resolution)".
+    Every row name is one method's: a checkpoint's row named as a baseline's, or a baseline
+    given twice, is a ConfigError (before any model loads)."""
     unknown = [b for b in baselines if b not in BASELINES]
     if unknown:
         raise ValueError(f"unknown baselines {unknown}; choose from {BASELINES}")
     if open3d_resolution not in OPEN3D_RESOLUTIONS:
         raise ValueError(f"open3d_resolution must be one of {OPEN3D_RESOLUTIONS}, got {open3d_resolution!r}")
+    rows = {b: b if b not in open3d_baselines.NAMES or open3d_resolution == "eval" else f"{b} (full resolution)"
+            for b in baselines}
+    twice = sorted({b for b in baselines if baselines.count(b) > 1})
+    if twice:
+        raise ConfigError(f"--baselines: {', '.join(twice)} given twice: each row once")
+    clash = sorted(set(checkpoints) & set(rows.values()))
+    if clash:  # one row would silently replace the other
+        raise ConfigError(f"--checkpoint: the row name {clash[0]!r} ({checkpoints[clash[0]]}) is also a baseline's "
+                          f"row: name the checkpoint's row otherwise, --checkpoint NAME=PATH")
     methods = {name: ModelMethod(load_model(path, backend).to(device), alignment, seed)
                for name, path in checkpoints.items()}
-    for b in baselines:
+    for b, name in rows.items():
         if b in open3d_baselines.NAMES:
             open3d_baselines.require()
-            name = b if open3d_resolution == "eval" else f"{b} (full resolution)"
             methods[name] = open3d_method(b, seed, open3d_resolution)
         else:
-            methods[b] = sift_method(seed) if b == "sift" else fixed_pose_method(b)
+            methods[name] = sift_method(seed) if b == "sift" else fixed_pose_method(b)
     return methods
 
 

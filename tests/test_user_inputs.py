@@ -120,3 +120,39 @@ def test_depth_modes_that_are_not_16_bit_grey_are_refused_by_name(tmp_path, mode
     Image.fromarray(values).save(path)
     with pytest.raises(DataError, match=rf"depth image {path}: .*PIL mode '?{mode.split('-')[0]}'?"):
         read_depth(path, 1000.0)
+
+
+# --- 2. evaluation rows: one name, one method
+
+def _trained(tmp_path, name="run"):
+    from gave.checkpoint import LAST
+    from gave.config import DataConfig, TrainConfig
+    from gave.train import train
+
+    out = str(tmp_path / name)
+    if not os.path.exists(os.path.join(out, LAST)):
+        train(TrainConfig(data=DataConfig(dataset="synthetic", size=16, scenes=1, pairs_per_scene=2), batch_size=2,
+                          steps=1, device="cpu", out=out), progress=False)
+    return os.path.join(out, LAST)
+
+
+def test_a_checkpoint_row_named_as_a_baseline_is_refused_not_lost(tmp_path):
+    import torch
+
+    from gave.config import ConfigError
+    from gave.evaluate import ModelMethod, checkpoint_rows, methods_for
+
+    path = _trained(tmp_path, "sift")  # its default row name is its folder's: "sift"
+    cpu = torch.device("cpu")
+    for specs, baselines, name in (([f"identity={path}"], ["identity"], "identity"), ([path], ["sift"], "sift"),
+                                   ([f"oracle={path}"], ["identity", "oracle"], "oracle")):
+        with pytest.raises(ConfigError, match=rf"row name '{name}' \(.*last.pt\) is also a baseline's row"):
+            methods_for(checkpoint_rows(specs), baselines, cpu)
+    with pytest.raises(ConfigError, match="--baselines: identity given twice"):
+        methods_for({}, ["identity", "sift", "identity"], cpu)
+    methods = methods_for(checkpoint_rows([f"mine={path}"]), ["identity", "sift"], cpu)
+    assert list(methods) == ["mine", "identity", "sift"] and isinstance(methods["mine"], ModelMethod)
+    done = _cli("gave.evaluate", "--checkpoint", f"identity={path}", "--baselines", "identity", "--size", "16",
+                "--scenes", "1", "--pairs-per-scene", "1", "--device", "cpu", "--out", str(tmp_path / "eval"))
+    _one_line_error(done, "--checkpoint", "'identity'", "also a baseline's row", status=2)
+    assert not os.path.exists(tmp_path / "eval")
