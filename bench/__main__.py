@@ -91,6 +91,18 @@ def _grids(text):
     raise argparse.ArgumentTypeError(f"expected n_grid values among {N_GRIDS}, e.g. 4, got {text!r}")
 
 
+def _backends(text):
+    """--backends: peers of bench op (the op's backends, reference+compile, fused-bilagrid)."""
+    from bilateral_slice import BACKENDS
+
+    known = BACKENDS + ("reference+compile", "fused-bilagrid")
+    names = [n for n in text.split(",") if n]
+    unknown = [n for n in names if n not in known]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"expected comma-separated peers from {list(known)}, got {text!r}")
+    return names
+
+
 def _parser():
     p = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -101,7 +113,7 @@ def _parser():
                     help="comma-separated names (default: all of the device's configs)")
     op.add_argument("--compile-reference", action="store_true",
                     help="also time torch.compile of the reference")
-    op.add_argument("--backends", default=None,
+    op.add_argument("--backends", type=_backends, default=None,
                     help="comma-separated peers to time (default: every one available)")
     op.add_argument("--baseline", default=None, metavar="JSON",
                     help="an op_<device>.json of another build on this machine, shown beside this run")
@@ -179,6 +191,10 @@ def _parser():
                      help="two digest files: write the table of what differs (to --markdown)")
     idn.add_argument("--labels", default="old,new", help="what to call OLD and NEW in the table")
     idn.add_argument("--markdown", default=None, metavar="MD", help="with --compare: where the table goes")
+    for writer in (op, enc, sw, ev, tr, bgp):
+        writer.add_argument("--replace", action="store_true",
+                            help="replace the table in --out even where it holds rows (or other settings) this run "
+                                 "does not measure")
     return p
 
 
@@ -194,8 +210,6 @@ def run_bilagrid(args):
     result.update(system=info, warmup=args.warmup, repeat=args.repeat)
     out = args.out or os.path.join(RESULTS, system.machine_slug(info))
     stem = f"bilagrid_{device.type}"
-    os.makedirs(out, exist_ok=True)
-    bilagrid.plot(result, os.path.join(out, stem + ".png"))
     markdown = "\n".join([f"# bilateral_slice.bilagrid ({device.type}): 3DGS bilateral grids, one grid and one "
                            "image, float32", "", system.markdown_header(info), "",
                            f"Medians of {args.repeat} calls after {args.warmup}; peak: one forward+backward above "
@@ -203,14 +217,15 @@ def run_bilagrid(args):
                            "row's over the formula's.", "", bilagrid.markdown(result), "",
                            f"Plot: {stem}.png", ""])
     print(markdown)
-    _write(out, stem, markdown, result)
+    _write(out, stem, markdown, result, args.replace)
+    bilagrid.plot(result, os.path.join(out, stem + ".png"))
 
 
 def run_identity(args):
     from . import identity
 
     if args.compare:
-        old, new = (_read_baseline("bench identity", path) for path in args.compare)
+        old, new = (_read_baseline("bench identity", path, "--compare") for path in args.compare)
         labels = args.labels.split(",")
         if len(labels) != 2:
             sys.exit("bench identity: --labels: expected OLD,NEW")
@@ -272,6 +287,9 @@ def run_train(args):
     out = args.out or os.path.join(RESULTS, system.machine_slug(info))
     stem = f"train_{device.type}"
     if result.get("curve"):
+        from .writer import check
+
+        check(os.path.join(out, stem + ".json"), result, args.replace)  # before the plot beside it
         os.makedirs(out, exist_ok=True)
         train.plot_curves(result, baseline, args.baseline_label, os.path.join(out, stem + "_loss.png"))
         text += [f"Loss curves of {args.curve_steps} steps (same seed and data): {stem}_loss.png", ""]
@@ -279,22 +297,39 @@ def run_train(args):
         result["baseline"] = dict(baseline, label=args.baseline_label)
     markdown = "\n".join(text)
     print(markdown)
-    _write(out, stem, markdown, result)
+    _write(out, stem, markdown, result, args.replace)
     if args.profile:
         prof = train.profile(config, device, progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True))
         markdown = "\n".join([title + ": profile", "", system.markdown_header(info), "",
                                train.profile_markdown(prof), ""])
         print(markdown)
-        _write(out, stem + "_profile", markdown, dict(prof, system=info))
+        _write(out, stem + "_profile", markdown, dict(prof, system=info), args.replace)
 
 
-def _read_baseline(command, path):
+def _read_baseline(command, path, flag="--baseline", needs=None):
+    """The results JSON `path` names (None for none), a dict with the entries `needs`
+    (default: those the command's baseline tables read); what is wrong with it is one line
+    naming the flag and the file."""
     if not path:
         return None
+    needs = needs if needs is not None else BASELINE_NEEDS[command]
     if not os.path.isfile(path):
-        sys.exit(f"{command}: --baseline: no file {path}")
-    with open(path, encoding="utf-8") as f:
-        return json.load(f)
+        sys.exit(f"{command}: {flag}: no file {path}")
+    try:
+        with open(path, encoding="utf-8") as f:
+            result = json.load(f)
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        sys.exit(f"{command}: {flag}: {path} is not a results JSON ({e})")
+    missing = [k for k in needs if not isinstance(result, dict) or k not in result]
+    if missing:
+        sys.exit(f"{command}: {flag}: {path} has no {', '.join(repr(k) for k in missing)}: not a results JSON of "
+                 f"{command}")
+    return result
+
+
+# What each command's comparison with a --baseline reads of it.
+BASELINE_NEEDS = {"bench op": ("rows",), "bench train": ("rows", "stages"), "bench evaluate": ("stages", "wall_s", "metrics"),
+                  "bench identity": ("system", "digests")}
 
 
 def run_evaluate(args):
@@ -325,7 +360,7 @@ def run_evaluate(args):
     markdown = "\n".join(text)
     print(markdown)
     out = args.out or os.path.join(RESULTS, system.machine_slug(info))
-    _write(out, f"evaluate_{device.type}", markdown, result)
+    _write(out, f"evaluate_{device.type}", markdown, result, args.replace)
 
 
 def run_sweep(args):
@@ -342,7 +377,7 @@ def run_sweep(args):
         result["headline"] = sweep.headline(result["encoder"])
         first = args.from_json[0]
         stem = args.stem or os.path.basename(first).removesuffix(".json").removesuffix("_partial")
-        _render_sweep(result, args.out or os.path.dirname(os.path.abspath(first)), stem)
+        _render_sweep(result, args.out or os.path.dirname(os.path.abspath(first)), stem, args.replace)
         return
     sizes, grids = args.sizes, args.grids
     device = torch.device(args.device)
@@ -363,35 +398,28 @@ def run_sweep(args):
                        progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True), partial=partial,
                        sizes=sizes, encoder_part=not args.no_encoder, grids=grids)
     result["system"] = info
-    _render_sweep(result, out, stem)
+    _render_sweep(result, out, stem, args.replace)
     os.remove(os.path.join(out, stem + "_partial.json"))
 
 
-def _render_sweep(result, out, stem):
+def _render_sweep(result, out, stem, replace=False):
     from . import sweep, system
 
     markdown = "\n".join([f"# n_grid x n_group sweep ({result['system']['device']})", "",
                           system.markdown_header(result["system"]), "", sweep.markdown(result), ""])
     print(markdown)
-    _write(out, stem, markdown, result)
+    _write(out, stem, markdown, result, replace)
     sweep.plot(result, os.path.join(out, stem + ".png"))
     sweep.plot_op(result, os.path.join(out, stem + "_op.png"))
     print(f"[bench] wrote {os.path.join(out, stem)}.png and {stem}_op.png", file=sys.stderr)
 
 
-def _write(out, stem, markdown, result):
-    """stem.md and stem.json in `out`, and the table's line in its system.txt."""
-    from . import system
+def _write(out, stem, markdown, result, replace=False):
+    """stem.md and stem.json in `out`, and the table's line in its system.txt (bench.writer:
+    never an empty table, never one replacing a larger one unless --replace)."""
+    from .writer import write
 
-    os.makedirs(out, exist_ok=True)
-    path = os.path.join(out, stem)
-    with open(path + ".md", "w", encoding="utf-8") as f:
-        f.write(markdown)
-    with open(path + ".json", "w", encoding="utf-8") as f:
-        json.dump(result, f, indent=2)
-    if "system" in result:
-        system.write_text(out, result["system"], stem)
-    print(f"[bench] wrote {path}.md and {path}.json", file=sys.stderr)
+    write(out, stem, markdown, result, replace)
 
 
 def run_encoder(args):
@@ -407,7 +435,7 @@ def run_encoder(args):
                           "", encoder.markdown(rows), ""])
     print(markdown)
     _write(args.out or os.path.join(RESULTS, system.machine_slug(info)), f"encoder_{device.type}",
-           markdown, {"system": info, "rows": rows})
+           markdown, {"system": info, "rows": rows}, args.replace)
 
 
 def run_op(args):
@@ -421,11 +449,14 @@ def run_op(args):
     unknown = [n for n in names if n not in table]
     if unknown:
         sys.exit(f"unknown config(s) {unknown}; choose from {list(table)}")
-    backends = args.backends.split(",") if args.backends else None
-    baseline = None
-    if args.baseline:
-        with open(args.baseline, encoding="utf-8") as f:
-            baseline = json.load(f)
+    backends = args.backends
+    if backends:
+        here = {p.label for n in names for p in op.peers(device, args.compile_reference, table[n])}
+        absent = [b for b in backends if b not in here]
+        if absent:  # they would measure nothing
+            sys.exit(f"bench op: --backends: {absent} cannot run here ({device.type}, configs {names}"
+                     f"{'' if args.compile_reference else ', without --compile-reference'}); available: {sorted(here)}")
+    baseline = _read_baseline("bench op", args.baseline)
     info = system.describe(device)
     ceilings = op.measure_ceilings(device)
     rows = []
@@ -461,11 +492,20 @@ def run_op(args):
     markdown = "\n".join(text) + "\n"
     print(markdown)
     out = args.out or os.path.join(RESULTS, system.machine_slug(info))
-    _write(out, f"op_{device.type}", markdown, result)
+    _write(out, f"op_{device.type}", markdown, result, args.replace)
 
 
 def main():
+    from .writer import RefusedWrite
+
     args = _parser().parse_args()
+    try:
+        _run(args)
+    except RefusedWrite as e:
+        sys.exit(f"bench {args.command}: {e}")
+
+
+def _run(args):
     if args.command == "op":
         run_op(args)
     elif args.command == "encoder":

@@ -156,3 +156,65 @@ def test_a_checkpoint_row_named_as_a_baseline_is_refused_not_lost(tmp_path):
                 "--scenes", "1", "--pairs-per-scene", "1", "--device", "cpu", "--out", str(tmp_path / "eval"))
     _one_line_error(done, "--checkpoint", "'identity'", "also a baseline's row", status=2)
     assert not os.path.exists(tmp_path / "eval")
+
+
+# --- 3. bench's results writer: never an empty table, never fewer rows over more unasked
+
+COMMITTED_OP = os.path.join(ROOT, "bench", "results", "AMD-EPYC-2threads", "op_cpu.json")
+
+
+def _committed_op_table(folder):
+    """A copy of the committed op_cpu table (.md and .json) in `folder`: {suffix: bytes}."""
+    import shutil
+
+    folder.mkdir(exist_ok=True)
+    for suffix in (".md", ".json"):
+        shutil.copy(COMMITTED_OP[:-5] + suffix, folder / f"op_cpu{suffix}")
+    return {s: (folder / f"op_cpu{s}").read_bytes() for s in (".md", ".json")}
+
+
+def _unchanged(folder, before):
+    return all((folder / f"op_cpu{s}").read_bytes() == b for s, b in before.items())
+
+
+def test_the_results_writer_refuses_empty_and_smaller_tables_unless_asked(tmp_path):
+    import json
+
+    from bench.writer import RefusedWrite, write
+
+    old = json.load(open(COMMITTED_OP, encoding="utf-8"))
+    old.pop("system")  # no system.txt line in this test
+    folder = tmp_path / "machine"
+    before = _committed_op_table(folder)
+    with pytest.raises(RefusedWrite, match="measured nothing"):
+        write(str(folder), "op_cpu", "# empty\n", dict(old, rows=[]))
+    with pytest.raises(RefusedWrite, match="measured nothing"):
+        write(str(tmp_path / "new"), "op_cpu", "# empty\n", dict(old, rows=[]), replace=True)
+    assert not (tmp_path / "new").exists()
+    fewer = dict(old, rows=[r for r in old["rows"] if r["backend"] != "warp"])
+    lost = len(old["rows"]) - len(fewer["rows"])
+    assert lost > 0
+    with pytest.raises(RefusedWrite, match=rf"holds {lost} rows this run did not measure \(e.g. rows .*backend=warp"):
+        write(str(folder), "op_cpu", "# fewer\n", fewer)
+    other = dict(old, configs={"llt": old["configs"]["llt"]}, rows=[r for r in old["rows"] if r["config"] == "llt"])
+    with pytest.raises(RefusedWrite, match=r"other settings \(configs differ\)"):
+        write(str(folder), "op_cpu", "# other\n", other)
+    assert _unchanged(folder, before)
+    rerun = dict(old, rows=[dict(r, forward_ms=r["forward_ms"] * 2) for r in old["rows"]])
+    write(str(folder), "op_cpu", "# rerun\n", rerun)  # the same rows measured again replace the table
+    assert json.load(open(folder / "op_cpu.json"))["rows"] == rerun["rows"]
+    write(str(folder), "op_cpu", "# fewer, asked\n", fewer, replace=True)
+    assert json.load(open(folder / "op_cpu.json"))["rows"] == fewer["rows"]
+    assert (folder / "op_cpu.md").read_text() == "# fewer, asked\n"
+    assert sorted(os.listdir(folder)) == ["op_cpu.json", "op_cpu.md"]  # no temporaries left
+
+
+def test_bench_op_with_backends_that_measure_nothing_writes_nothing(tmp_path):
+    folder = tmp_path / "machine"
+    before = _committed_op_table(folder)
+    done = _cli("bench", "op", "--backends", "foo", "--out", str(folder))
+    _one_line_error(done, "--backends", "'foo'", status=2)
+    done = _cli("bench", "op", "--configs", "llt", "--backends", "fused-bilagrid", "--out", str(folder))
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert "--backends: ['fused-bilagrid'] cannot run here" in done.stderr
+    assert _unchanged(folder, before)
