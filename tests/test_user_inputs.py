@@ -218,3 +218,47 @@ def test_bench_op_with_backends_that_measure_nothing_writes_nothing(tmp_path):
     assert done.returncode == 1 and "Traceback" not in done.stderr
     assert "--backends: ['fused-bilagrid'] cannot run here" in done.stderr
     assert _unchanged(folder, before)
+
+
+# --- 4. TUM's text files: associated by timestamp, whatever their line order
+
+def _shuffle_lines(path, seed):
+    lines = path.read_text().splitlines()
+    head, body = [line for line in lines if line.startswith("#")], [line for line in lines if not line.startswith("#")]
+    random.Random(seed).shuffle(body)
+    path.write_text("\n".join(head + body) + "\n")
+
+
+def test_tum_frames_and_pairs_follow_the_timestamps_not_the_line_order(tmp_path):
+    from gave.data import FramePairs, tum
+
+    from .test_data import _write_tum
+
+    ordered, shuffled = tmp_path / "a" / "rgbd_dataset_freiburg1_xyz", tmp_path / "b" / "rgbd_dataset_freiburg1_xyz"
+    _write_tum(ordered, n=8)
+    _write_tum(shuffled, n=8)
+    for k, name in enumerate(("rgb.txt", "depth.txt", "groundtruth.txt")):
+        _shuffle_lines(shuffled / name, seed=k)
+    assert (shuffled / "depth.txt").read_text() != (ordered / "depth.txt").read_text()
+    want, got = tum(ordered)[0], tum(shuffled)[0]
+    assert len(got) == len(want) == 8
+    for a, b in zip(want, got):
+        assert os.path.relpath(a.color, ordered) == os.path.relpath(b.color, shuffled)
+        assert os.path.relpath(a.depth, ordered) == os.path.relpath(b.depth, shuffled)
+        assert a.number == b.number
+        np.testing.assert_array_equal(a.pose, b.pose)
+    # each colour frame is the one 5 ms before its depth frame; pairs are 2 frames apart in time
+    for f in got:
+        t_rgb, t_depth = (float(os.path.basename(p)[:-4]) for p in (f.color, f.depth))
+        assert t_depth - t_rgb == pytest.approx(0.005, abs=1e-6)
+    times = [[float(os.path.basename(f.depth)[:-4]) for f in pair] for pair in FramePairs([got], 2, 32).pairs]
+    assert times and all(t1 - t0 == pytest.approx(0.2, abs=1e-6) for t0, t1 in times)
+
+
+def test_tum_association_is_nearest_first_and_one_to_one():
+    from gave.data.readers import associate
+
+    depth = np.array([10.03, 10.0, 10.011, 20.0])  # out of order; 10.011 is nearer 10.01 than 10.0 is
+    rgb = np.array([10.01, 10.04, 9.99])
+    assert associate(depth, rgb, 0.02) == [(1, 2), (2, 0), (0, 1)]  # 20.0 has none within 20 ms
+    assert associate(np.array([1.0, 1.001]), np.array([1.0005]), 0.02) == [(0, 0)]  # once each

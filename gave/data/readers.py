@@ -161,13 +161,36 @@ def _slerp(q0, q1, a):
     return q / np.linalg.norm(q)
 
 
+def associate(first, second, max_dt=TUM_MAX_DT):
+    """(i, j) index pairs of two timestamp arrays, as the TUM tools' associate.py makes
+    them whatever the order of either: of all pairs less than max_dt seconds apart, the
+    closest first, each timestamp used once; sorted by first[i]."""
+    order = np.argsort(second, kind="stable")
+    ordered = np.asarray(second)[order]
+    candidates = []
+    for i, t in enumerate(first):
+        lo, hi = np.searchsorted(ordered, [t - max_dt, t + max_dt])
+        candidates += [(abs(t - ordered[k]), i, int(order[k])) for k in range(max(lo - 1, 0), min(hi + 1, len(ordered)))
+                       if abs(t - ordered[k]) < max_dt]
+    candidates.sort()
+    used_first, used_second, pairs = set(), set(), []
+    for _, i, j in candidates:
+        if i not in used_first and j not in used_second:
+            used_first.add(i)
+            used_second.add(j)
+            pairs.append((i, j))
+    return sorted(pairs, key=lambda p: (first[p[0]], p[0]))
+
+
 def tum(root, K=None):
     """One TUM RGB-D sequence folder: rgb.txt, depth.txt, groundtruth.txt (timestamp tx
-    ty tz qx qy qz qw, camera-to-world). Each depth frame takes the colour frame nearest
-    in time (within 20 ms, else it is dropped) and the pose interpolated at its
-    timestamp (depth frames outside the ground truth's time span are dropped). Depth
-    scale 5000. K: given (3x3), or the published calibration of the freiburg1/2/3 camera
-    named in the folder name. Frame numbers are the depth frames' positions in depth.txt."""
+    ty tz qx qy qz qw, camera-to-world), their lines in any order. Depth and colour frames
+    are associated by timestamp as the TUM tools do (associate: nearest first, less than 20
+    ms apart, each frame once; a depth frame without a colour frame is dropped); each
+    takes the pose interpolated at its depth timestamp (depth frames outside the ground
+    truth's time span are dropped). Depth scale 5000. K: given (3x3), or the published
+    calibration of the freiburg1/2/3 camera named in the folder name. Frame numbers are the
+    depth frames' positions in time order (pairs are `spacing` depth frames apart in time)."""
     if K is None:
         name = os.path.basename(os.path.normpath(root))
         cam = next((v for k, v in TUM_INTRINSICS.items() if k in name), None)
@@ -181,12 +204,12 @@ def tum(root, K=None):
     depth = _read_tum_list(os.path.join(root, "depth.txt"), 2)
     gt = np.array(_read_tum_list(os.path.join(root, "groundtruth.txt"), 8, numeric=8, quaternion=4), dtype=np.float64)
     gt = gt[np.argsort(gt[:, 0])]
-    rgb_t = np.array([float(r[0]) for r in rgb])
+    depth_t = np.array([float(d[0]) for d in depth])
+    position = np.argsort(np.argsort(depth_t, kind="stable"), kind="stable")  # in time order, of all depth frames
     frames = []
-    for n, (ts, dpath) in enumerate(depth):
-        t = float(ts)
-        k = int(np.argmin(np.abs(rgb_t - t)))
-        if abs(rgb_t[k] - t) > TUM_MAX_DT or not gt[0, 0] <= t <= gt[-1, 0]:
+    for i, k in associate(depth_t, np.array([float(r[0]) for r in rgb])):
+        t, dpath, n = depth_t[i], depth[i][1], int(position[i])
+        if not gt[0, 0] <= t <= gt[-1, 0]:
             continue
         j = min(max(int(np.searchsorted(gt[:, 0], t)), 1), len(gt) - 1)
         a = 0.0 if gt[j, 0] == gt[j - 1, 0] else (t - gt[j - 1, 0]) / (gt[j, 0] - gt[j - 1, 0])
