@@ -30,7 +30,7 @@ from .checkpoint import (LAST, CheckpointError, build_model, checkpoint_config, 
                          remove_stale_temporaries, save_atomic, training_checkpoint)
 from .config import RESUMABLE, ConfigError, add_arguments, config_from, given_values
 from .data import InMemory, build_dataset
-from .errors import add_debug_flag, first_line, reported
+from .errors import UserError, add_debug_flag, first_line, reported
 from .run_folder import owned
 
 def _step_generator(config, step, rank):
@@ -61,19 +61,20 @@ class Logger:
         """resume_step: the checkpoint's step when resuming (rows after it, logged before a
         kill, are dropped from log.csv and, by TensorBoard's purge_step, from the event
         files: the resumed run logs those steps again), else None (a new log)."""
-        self.csv_path = os.path.join(out, "log.csv")
-        new = resume_step is None or not os.path.exists(self.csv_path)
+        self.csv_path = os.path.join(out, LOG)
+        new = resume_step is None or not os.path.exists(self.csv_path) or os.path.getsize(self.csv_path) == 0
         if not new:
             _truncate_log(self.csv_path, resume_step)
         self.file = open(self.csv_path, "w" if new else "a", newline="", encoding="utf-8")
         self.csv = csv.DictWriter(self.file, self.FIELDS)
         if new:
             self.csv.writeheader()
+            self.file.flush()  # a run killed before its first row still leaves a header
         try:
             from torch.utils.tensorboard import SummaryWriter
 
             purge = None if resume_step is None else resume_step + 1
-            self.tb = SummaryWriter(os.path.join(out, "tensorboard"), purge_step=purge)
+            self.tb = SummaryWriter(os.path.join(out, EVENTS), purge_step=purge)
         except ImportError:
             self.tb = None
             warnings.warn("tensorboard is not installed: logging to CSV only (pip install tensorboard)")
@@ -92,6 +93,33 @@ class Logger:
             self.tb.close()
 
 
+def check_logs(out, resume):
+    """Before the first step: log.csv must be a file and tensorboard/ a folder where they
+    exist, and, for a resumed run, log.csv the CSV this Logger wrote (a header row of
+    Logger.FIELDS); else a UserError naming it. An empty log.csv (killed before the
+    header reached the disk) is started again."""
+    path, events = os.path.join(out, LOG), os.path.join(out, EVENTS)
+    problem = None
+    if os.path.lexists(events) and not os.path.isdir(events):
+        path, problem = events, "is not a folder"
+    elif os.path.lexists(path) and not os.path.isfile(path):
+        problem = "is not a file"
+    elif resume and os.path.isfile(path):
+        try:
+            with open(path, newline="", encoding="utf-8") as f:
+                rows = list(csv.reader(f))  # all of it, as _truncate_log reads it after the first step
+            header = rows[0] if rows else None
+        except (OSError, UnicodeDecodeError, csv.Error) as e:
+            problem = f"does not read as CSV text ({first_line(e)})"
+        else:
+            if header is not None and tuple(header) != Logger.FIELDS:  # empty: the Logger starts it again
+                problem = f"does not start with the header {','.join(Logger.FIELDS)}"
+    if problem:
+        what = "--resume" if resume else "--out"
+        raise UserError(f"{what}: {path} {problem}: it is not a log this training wrote; move it away"
+                          + (" to resume with a new log, or start again with --overwrite" if resume else ""))
+
+
 def _truncate_log(path, step):
     """Keeps log.csv's rows up to `step`, rewritten atomically."""
     with open(path, newline="", encoding="utf-8") as f:
@@ -105,12 +133,19 @@ def _truncate_log(path, step):
     os.replace(tmp, path)
 
 
+# What a run writes into its folder; a folder holding any of them is a run (one killed
+# before its first checkpoint too), which a new run must not mix its logs into.
+LOG, EVENTS = "log.csv", "tensorboard"
+
+
 def existing_run(out):
-    """What the checkpoint in `out` is ("a checkpoint at step N", "an unreadable
-    checkpoint"), None when it holds none."""
+    """What the run in `out` is ("a checkpoint at step N", "an unreadable checkpoint", "a
+    run without a checkpoint (log.csv, tensorboard/)"), None when it holds none."""
     path = os.path.join(out, LAST)
     if not os.path.exists(path):
-        return None
+        logs = [name + ("/" if name == EVENTS else "") for name in (LOG, EVENTS)
+                if os.path.lexists(os.path.join(out, name))]
+        return f"a run without a checkpoint ({', '.join(logs)}: stopped before its first save)" if logs else None
     try:
         return f"a checkpoint at step {load_checkpoint(path)['step']}"
     except CheckpointError:
@@ -203,8 +238,11 @@ def _train(config, progress, dataset, checkpoint):
             raise FileNotFoundError(f"--resume: no checkpoint at {last}")
         ckpt = checkpoint if checkpoint is not None else load_checkpoint(last)
     elif not config.overwrite and (held := existing_run(config.out)) is not None:
-        raise FileExistsError(f"{config.out} holds {held}: pass --resume to continue it, --overwrite to start "
-                              f"again there, or choose another --out")
+        resume = "" if held.startswith("a run without") else "--resume to continue it, "
+        raise FileExistsError(f"{config.out} holds {held}: pass {resume}--overwrite to start again there, or choose "
+                              f"another --out")
+    if is_main:
+        check_logs(config.out, config.resume)
     torch.manual_seed(config.seed)  # the same initial weights on every rank
     model = build_model(config).to(device)
     optimiser = torch.optim.Adam(model.parameters(), lr=config.lr, eps=config.eps,
@@ -294,10 +332,10 @@ def _train(config, progress, dataset, checkpoint):
 
 def _clear_run(out):
     """--overwrite: the previous run's checkpoint and logs go (only those: other files stay)."""
-    for name in (LAST, "log.csv"):
-        if os.path.exists(os.path.join(out, name)):
+    for name in (LAST, LOG):
+        if os.path.isfile(os.path.join(out, name)) or os.path.islink(os.path.join(out, name)):
             os.remove(os.path.join(out, name))
-    shutil.rmtree(os.path.join(out, "tensorboard"), ignore_errors=True)
+    shutil.rmtree(os.path.join(out, EVENTS), ignore_errors=True)
 
 
 @reported("python -m gave.train")

@@ -262,3 +262,78 @@ def test_tum_association_is_nearest_first_and_one_to_one():
     rgb = np.array([10.01, 10.04, 9.99])
     assert associate(depth, rgb, 0.02) == [(1, 2), (2, 0), (0, 1)]  # 20.0 has none within 20 ms
     assert associate(np.array([1.0, 1.001]), np.array([1.0005]), 0.02) == [(0, 0)]  # once each
+
+
+# --- 5. run folders: a run without a checkpoint is a run; a damaged log is named before the first step
+
+def _tiny(out, **kw):
+    from gave.config import DataConfig, TrainConfig
+
+    return TrainConfig(data=DataConfig(dataset="synthetic", size=16, scenes=1, pairs_per_scene=2), batch_size=2,
+                       device="cpu", log_every=1, checkpoint_every=1, out=str(out), **dict(dict(steps=1), **kw))
+
+
+def _run_copy(tmp_path, name):
+    """A copy of a one-step run (checkpoint, log.csv, tensorboard/), trained once per test."""
+    import shutil
+
+    from gave.train import train
+
+    base = tmp_path / "base"
+    if not base.exists():
+        train(_tiny(base), progress=False)
+    shutil.copytree(base, tmp_path / name)
+    return tmp_path / name
+
+
+def _events(out):
+    return sorted(p for p in (out / "tensorboard").iterdir()) if (out / "tensorboard").is_dir() else []
+
+
+def test_a_run_killed_before_its_first_checkpoint_is_not_replaced_unasked(tmp_path):
+    from gave.checkpoint import LAST
+    from gave.train import train
+
+    out = _run_copy(tmp_path, "killed")
+    (out / LAST).unlink()  # as a run killed after logging, before its first save
+    log, events = (out / "log.csv").read_bytes(), _events(out)
+    with pytest.raises(FileExistsError, match=r"holds a run without a checkpoint \(log.csv, tensorboard/"):
+        train(_tiny(out), progress=False)
+    assert (out / "log.csv").read_bytes() == log and _events(out) == events
+    (out / "log.csv").unlink()  # tensorboard events alone are a run too
+    with pytest.raises(FileExistsError, match=r"a run without a checkpoint \(tensorboard/"):
+        train(_tiny(out), progress=False)
+    train(_tiny(out, steps=2, overwrite=True), progress=False)  # asked: started again, one log, one event file
+    rows = (out / "log.csv").read_text().splitlines()
+    assert rows[0].startswith("step,loss") and [r.split(",")[0] for r in rows[1:]] == ["1", "2"]
+    assert len(_events(out)) == 1
+
+
+@pytest.mark.parametrize("damage", ["bytes", "folder", "no header", "empty"])
+def test_a_damaged_log_on_resume_is_named_before_the_first_step(tmp_path, damage):
+    from gave.checkpoint import LAST, load_checkpoint
+    from gave.errors import UserError
+    from gave.train import train
+
+    out = _run_copy(tmp_path, "run")
+    log = out / "log.csv"
+    if damage == "bytes":
+        log.write_bytes(b"\xff\xfe\x00\x01garbage\x80")
+    elif damage == "folder":
+        log.unlink()
+        log.mkdir()
+    elif damage == "no header":
+        log.write_text("1,0.5,,,,3.0,1.0\n")
+    else:
+        log.write_bytes(b"")
+    if damage == "empty":  # nothing to keep: the resumed run starts its log again, with its header
+        train(_tiny(out, steps=2, resume=True), progress=False)
+        rows = log.read_text().splitlines()
+        assert rows[0].startswith("step,loss") and [r.split(",")[0] for r in rows[1:]] == ["2"]
+        return
+    with pytest.raises(UserError, match=rf"--resume: {log} (does not|is not)"):
+        train(_tiny(out, steps=2, resume=True), progress=False)
+    assert load_checkpoint(str(out / LAST))["step"] == 1  # no step was taken
+    if damage == "bytes":  # and the command line says it in one line
+        done = _cli("gave.train", "--out", str(out), "--resume", "--steps", "2", "--device", "cpu")
+        _one_line_error(done, "log.csv", status=1)
