@@ -498,7 +498,13 @@ def run_op(args):
 def main():
     from .writer import RefusedWrite
 
+    from gave.errors import environment_problem
+
     args = _parser().parse_args()
+    problem = environment_problem()
+    if problem:
+        print(f"python -m bench: error: {problem}", file=sys.stderr)
+        sys.exit(2)
     try:
         _run(args)
     except RefusedWrite as e:

@@ -141,6 +141,8 @@ def check_value(f, value):
     kind = type(default) if default is not None and default is not dataclasses.MISSING else str
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
+    if kind is str and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return f"must be text, got the number {value!r} (quote it in a file: \"...\")"
     if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
         return f"must be {kind.__name__}, got {value!r}"
     if kind is float and not math.isfinite(value):
@@ -156,6 +158,9 @@ def check_value(f, value):
 
 def _option_fields(cls):
     return [f for f in fields(cls) if f.name != "data"]
+
+
+DATA_FIELDS = {f.name for f in fields(DataConfig)}
 
 
 class ConfigError(UserError, ValueError):
@@ -190,6 +195,9 @@ def merge(config, values, source):
     return out
 
 
+_YAML_INT, _YAML_FLOAT = "tag:yaml.org,2002:int", "tag:yaml.org,2002:float"
+
+
 def _yaml_without_duplicates(stream, path):
     """yaml.safe_load, except that a key given twice in one mapping is an error naming it
     (YAML would keep the last silently; TOML refuses it itself)."""
@@ -197,6 +205,17 @@ def _yaml_without_duplicates(stream, path):
 
     class Loader(yaml.SafeLoader):
         pass
+
+    # Numbers as YAML 1.2 (and the README) write them: 1e-4 is a float (YAML 1.1 wants
+    # 1.0e-4 and reads 1e-4 as text), 0:0.7 and 1:30 are text, not base-60 numbers.
+    Loader.yaml_implicit_resolvers = {
+        first: [(tag, rx) for tag, rx in resolvers if tag not in (_YAML_INT, _YAML_FLOAT)]
+        for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+    Loader.add_implicit_resolver(_YAML_INT, re.compile(r"^[-+]?[0-9]+$"), list("-+0123456789"))
+    Loader.add_implicit_resolver(_YAML_FLOAT, re.compile(
+        r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$"),
+        list("-+0123456789."))
+    Loader.add_constructor(_YAML_INT, lambda loader, node: int(loader.construct_scalar(node), 10))
 
     def mapping(loader, node, deep=False):
         seen = {}
@@ -237,14 +256,45 @@ def read_file(path):
     return data
 
 
+# The options only some models or datasets use: one of them set (to other than its
+# default) for a model or dataset that does not use it is refused, not recorded unused.
+USED_BY = {"fusion": ("model", ("gave",)), "n_grid": ("model", ("gave",)), "n_group": ("model", ("gave",)),
+           "scales": ("model", ("gave",)), "backend": ("model", ("gave",)),
+           "scenes": ("dataset", ("synthetic",)), "pairs_per_scene": ("dataset", ("synthetic",)),
+           "root": ("dataset", ("scannet", "3dmatch", "tum")), "frames": ("dataset", ("scannet", "3dmatch", "tum")),
+           "spacing": ("dataset", ("scannet", "3dmatch", "tum")),
+           "skip_invalid": ("dataset", ("scannet", "3dmatch", "tum")), "intrinsics": ("dataset", ("tum",))}
+
+
 def check_data(data, source="command line"):
     """The checks across data options, once every source is merged: the split must be one
-    of the dataset's."""
+    of the dataset's, and a recorded dataset needs its root folder."""
     splits = dataset_splits(data.dataset)
     if data.split not in splits:
         raise ConfigError(f"{source}: option 'split' must be one of {list(splits)} for the {data.dataset} dataset, "
                           f"got {data.split!r}")
+    if data.dataset != "synthetic" and not data.root:
+        raise ConfigError(f"{source}: option 'root' must be given for the {data.dataset} dataset: --root FOLDER "
+                          f"(the folder that holds its frames)")
     return data
+
+
+def check_used(config, given, defaults, source="command line"):
+    """Refuses an option of `given` ({name: value}) that config's model or dataset does
+    not use (USED_BY), unless it is the default's (`defaults`: a config of config's type)
+    anyway; config: a TrainConfig or a DataConfig."""
+    data = config.data if isinstance(config, TrainConfig) else config
+    default_data = defaults.data if isinstance(defaults, TrainConfig) else defaults
+    for name, value in given.items():
+        name = name.replace("-", "_")
+        if name not in USED_BY:
+            continue
+        owner, users = USED_BY[name]
+        chosen = config.model if owner == "model" else data.dataset
+        default = getattr(default_data if name in DATA_FIELDS else defaults, name)
+        if chosen not in users and value != default:
+            raise ConfigError(f"{source}: option {name!r} ({value!r}) is not used by the {owner} {chosen!r} (only "
+                              f"by {', '.join(users)}): leave it out")
 
 
 def _flag_type(f):
@@ -329,7 +379,12 @@ def config_from(given):
     if given["source"]:
         config = merge(config, given["file"], given["source"])
     config = merge(config, given["flags"], "command line")
-    check_data(config.data)
+    if not config.resume:  # a resumed run takes the checkpoint's config, checked when it was trained
+        check_data(config.data)
+        file = dict(given["file"])
+        file.update(file.pop("data", None) or {})
+        check_used(config, file, TrainConfig(), given["source"])
+        check_used(config, given["flags"], TrainConfig())
     return config
 
 
@@ -347,7 +402,10 @@ def from_args(args, parser=None):
 def data_from_args(args, defaults, parser=None):
     """The DataConfig of a command line made with add_options(parser, DataConfig, defaults)."""
     try:
-        return check_data(merge(defaults, given_options(args, DataConfig), "command line"))
+        given = given_options(args, DataConfig)
+        data = check_data(merge(defaults, given, "command line"))
+        check_used(data, given, defaults)
+        return data
     except ConfigError as e:
         if parser is None:
             raise

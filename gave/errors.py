@@ -30,15 +30,33 @@ def add_debug_flag(parser):
     return parser
 
 
+def environment_problem():
+    """What is wrong with the environment variables the command lines read (GAVE_DEBUG,
+    bilateral_slice's BILATERAL_SLICE_BACKEND), or None: checked at the start, not in the
+    first forward pass after the data is built."""
+    if os.environ.get(ENV_DEBUG, "") not in ("", "0", "1"):
+        return f"{ENV_DEBUG}={os.environ[ENV_DEBUG]!r}: expected 1 (show tracebacks) or 0, or unset"
+    from bilateral_slice._backends import BACKENDS, ENV_BACKEND, unavailable_reason
+
+    forced = os.environ.get(ENV_BACKEND, "")
+    if forced not in ("", "auto") + BACKENDS:
+        return f"{ENV_BACKEND}={forced!r}: expected one of {', '.join(('auto',) + BACKENDS)}, or unset"
+    reason = unavailable_reason(forced, "cpu") if forced in ("native", "warp") else None  # not the device's fault
+    if reason:
+        return f"{ENV_BACKEND}={forced!r}: that backend cannot run here: {reason}"
+    return None
+
+
 def reported(prog):
-    """Decorates a command line's main(argv=None): a UserError (or a missing file) is one
-    line on stderr and exit status 1."""
+    """Decorates a command line's main(argv=None): a bad environment variable is one line
+    and exit status 2 (before any work); a UserError (or a missing file) one line on
+    stderr and exit status 1."""
     def wrap(main):
         @functools.wraps(main)
         def run(argv=None):
-            if os.environ.get(ENV_DEBUG, "") not in ("", "0", "1"):
-                print(f"{prog}: error: {ENV_DEBUG}={os.environ[ENV_DEBUG]!r}: expected 1 (show tracebacks) or 0, "
-                      f"or unset", file=sys.stderr)
+            problem = environment_problem()
+            if problem:
+                print(f"{prog}: error: {problem}", file=sys.stderr)
                 sys.exit(2)
             try:
                 return main(argv)

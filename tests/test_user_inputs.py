@@ -337,3 +337,64 @@ def test_a_damaged_log_on_resume_is_named_before_the_first_step(tmp_path, damage
     if damage == "bytes":  # and the command line says it in one line
         done = _cli("gave.train", "--out", str(out), "--resume", "--steps", "2", "--device", "cpu")
         _one_line_error(done, "log.csv", status=1)
+
+
+# --- 8-10. options: a recorded dataset needs --root; an unused option is refused; the
+# backend variable is checked at the start; YAML numbers as the README writes them
+
+@pytest.mark.parametrize("given, words", [
+    ({"dataset": "3dmatch"}, ["'root' must be given for the 3dmatch dataset"]),
+    ({"dataset": "tum"}, ["'root' must be given for the tum dataset"]),
+    ({"model": "urr-rgb", "n_grid": 4}, ["'n_grid' (4) is not used by the model 'urr-rgb'"]),
+    ({"model": "urr-rgbd", "fusion": "affine"}, ["'fusion'", "not used by the model 'urr-rgbd'"]),
+    ({"intrinsics": "500,500,40,30"}, ["'intrinsics'", "not used by the dataset 'synthetic'"]),
+    ({"dataset": "3dmatch", "root": "x", "scenes": 3}, ["'scenes' (3) is not used by the dataset '3dmatch'"]),
+    ({"root": "x"}, ["'root'", "not used by the dataset 'synthetic'"]),
+])
+def test_options_a_run_would_not_use_or_needs_are_refused_where_parsed(given, words):
+    from gave.config import ConfigError, config_from
+
+    with pytest.raises(ConfigError) as info:
+        config_from({"file": {}, "source": None, "flags": given})
+    for w in words:
+        assert w in str(info.value)
+    # at their defaults they change nothing and pass
+    config_from({"file": {}, "source": None, "flags": {"model": "urr-rgb", "n_grid": 3, "fusion": "llt"}})
+
+
+@pytest.mark.parametrize("module, args, words", [
+    ("gave.train", ["--dataset", "3dmatch"], ["--root"]),
+    ("gave.evaluate", ["--dataset", "tum", "--baselines", "identity"], ["--root"]),
+    ("gave.evaluate", ["--dataset", "3dmatch", "--root", "x", "--scenes", "2"], ["'scenes'", "not used"]),
+])
+def test_missing_roots_and_unused_options_are_usage_errors(module, args, words):
+    _one_line_error(_cli(module, *args), *words, status=2)
+
+
+@pytest.mark.parametrize("value, words", [("xyz", "expected one of auto, native, warp, reference"), ("", None),
+                                          ("reference", None)])
+def test_the_backend_variable_is_checked_before_any_work(monkeypatch, value, words):
+    from gave.errors import environment_problem
+
+    monkeypatch.setenv("BILATERAL_SLICE_BACKEND", value)
+    problem = environment_problem()
+    if words is None:
+        assert problem is None
+        return
+    assert f"BILATERAL_SLICE_BACKEND='{value}'" in problem and words in problem
+    done = _cli("gave.train", "--steps", "1", "--size", "16", "--device", "cpu", env={"BILATERAL_SLICE_BACKEND": value})
+    _one_line_error(done, "BILATERAL_SLICE_BACKEND='xyz'", status=2)
+
+
+def test_yaml_numbers_as_the_readme_writes_them(tmp_path):
+    from gave.config import ConfigError, TrainConfig, merge, read_file
+
+    path = tmp_path / "run.yaml"
+    path.write_text("lr: 1e-4\neps: 1.0e-4\nweight_decay: 1E-6\nsteps: 010\nseed: +3\n"
+                    "data:\n  dataset: 3dmatch\n  root: frames\n  frames: 0:0.7\n")
+    config = merge(TrainConfig(), read_file(str(path)), str(path))
+    assert (config.lr, config.eps, config.weight_decay, config.steps, config.seed) == (1e-4, 1e-4, 1e-6, 10, 3)
+    assert config.data.frames == "0:0.7"  # text, not the base-60 number 0.7
+    path.write_text("out: 1.5\n")
+    with pytest.raises(ConfigError, match=r"'out' must be text, got the number 1.5 \(quote it"):
+        merge(TrainConfig(), read_file(str(path)), str(path))
