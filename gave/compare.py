@@ -25,6 +25,7 @@ from .clone import SEVEN_SCENES
 from .config import DataConfig, TrainConfig, device_flag, whole_number
 from .data import InMemory, build_dataset
 from .errors import add_debug_flag, reported
+from .run_folder import require_writable
 from .train import train, training_set
 
 # key -> (row name, model, fusion)
@@ -221,7 +222,8 @@ def run(argv=None):
         except ImportError as e:
             parser.error(f"argument --baselines: {e}")
     device = pick_device(args.device)
-    os.makedirs(args.out, exist_ok=True)
+    for folder, option in ((args.out, "--out"), (args.runs, "--runs")):  # before the work, not after it
+        require_writable(folder, option)
     records, per_pair = [], {}
     total = len(datasets) * len(methods) * len(seeds)
     for dataset in datasets:

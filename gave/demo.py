@@ -15,6 +15,7 @@ from .checkpoint import LAST, pick_device
 from .clone import COMMITTED_GAVE_64
 from .config import DataConfig, TrainConfig, device_flag, whole_number
 from .errors import add_debug_flag, reported
+from .run_folder import require_writable
 from .train import train
 
 # A small GAVE trained on the real 7-Scenes frames (results/comparison-cpu-64px/README.md),
@@ -41,6 +42,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.size % 8:
         p.error(f"argument --size: must be a multiple of 8, got {args.size}")
+    require_writable(args.out)  # before the training: the demo must not end in a folder it cannot write
     run = os.path.join(args.out, "train")
     if args.pretrained and not os.path.isfile(args.pretrained):
         if args.pretrained != PRETRAINED:

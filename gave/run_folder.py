@@ -27,8 +27,27 @@ class NotWritable(UserError):
     """An output folder that cannot be written (checked before the work, not after it)."""
 
 
+def _file_in_the_way(folder):
+    """The path of `folder` or of a folder above it that is a file, else None."""
+    path = os.path.abspath(folder)
+    while path and not os.path.isdir(path):
+        if os.path.lexists(path):
+            return path
+        parent = os.path.dirname(path)
+        if parent == path:
+            break
+        path = parent
+    return None
+
+
 def require_writable(folder, option="--out"):
-    """Makes `folder` if missing and checks that a file can be written there."""
+    """Makes `folder` if missing and checks that a file can be written there; what is in
+    the way (a file of its name or above it, no permission, a name too long) is a
+    NotWritable naming the option."""
+    blocker = _file_in_the_way(folder)
+    if blocker:
+        where = "is a file" if blocker == os.path.abspath(folder) else f"is below {blocker}, which is a file"
+        raise NotWritable(f"{option} {folder}: {where}, not a folder")
     probe = os.path.join(folder, f".write-test-{os.getpid()}")
     try:
         os.makedirs(folder, exist_ok=True)
@@ -60,7 +79,7 @@ def owned(folder):
             _held[key] -= 1
         return
     created = not os.path.isdir(folder)
-    os.makedirs(folder, exist_ok=True)
+    require_writable(folder)  # makes it
     lock = filelock.FileLock(os.path.join(folder, LOCK), timeout=0)
     try:
         lock.acquire()

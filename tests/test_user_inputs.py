@@ -398,3 +398,42 @@ def test_yaml_numbers_as_the_readme_writes_them(tmp_path):
     path.write_text("out: 1.5\n")
     with pytest.raises(ConfigError, match=r"'out' must be text, got the number 1.5 \(quote it"):
         merge(TrainConfig(), read_file(str(path)), str(path))
+
+
+# --- 11. an --out that cannot be written: named before the work, in every command line
+
+def _unwritable(tmp_path, kind):
+    (tmp_path / "file").write_text("x")
+    return {"a file": str(tmp_path / "file"), "below a file": str(tmp_path / "file" / "out"),
+            "too long": str(tmp_path / ("n" * 300)),
+            "read-only": "/proc/no-such-folder/out" if os.geteuid() == 0 else str(tmp_path / "ro" / "out")}[kind]
+
+
+@pytest.mark.parametrize("kind, words", [("a file", "is a file, not a folder"),
+                                         ("below a file", "which is a file, not a folder"),
+                                         ("too long", "cannot write there (File name too long)"),
+                                         ("read-only", "cannot write there")])
+def test_an_unwritable_out_is_named(tmp_path, kind, words):
+    from gave.run_folder import NotWritable, owned, require_writable
+
+    if kind == "read-only" and os.geteuid() != 0:
+        (tmp_path / "ro").mkdir()
+        (tmp_path / "ro").chmod(0o500)
+    out = _unwritable(tmp_path, kind)
+    with pytest.raises(NotWritable, match=rf"--out .*{words}".replace("(", r"\(").replace(")", r"\)")):
+        require_writable(out)
+    with pytest.raises(NotWritable, match="--out"):
+        with owned(out):  # as training takes its run folder
+            pass
+
+
+@pytest.mark.parametrize("module, args", [
+    ("gave.train", ["--steps", "1", "--size", "16", "--device", "cpu"]),
+    ("gave.demo", ["--steps", "1", "--size", "16", "--pretrained", "", "--device", "cpu"]),
+    ("gave.compare", ["--datasets", "synthetic", "--steps", "1", "--size", "16", "--device", "cpu"]),
+])
+def test_train_demo_and_compare_check_out_before_the_work(tmp_path, module, args):
+    out = _unwritable(tmp_path, "below a file")
+    done = _cli(module, *args, "--out", out)
+    _one_line_error(done, f"--out {out}: is below", status=1)
+    assert "[demo] 1/2" not in done.stderr and "[compare] 1/" not in done.stderr
