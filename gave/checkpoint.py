@@ -151,6 +151,24 @@ def export_weights(checkpoint_path, path, dtype=torch.float16):
     save_atomic({"format": FORMAT, "model": model, "step": ckpt["step"], "config": ckpt["config"]}, path)
 
 
+def check_weights(state, source):
+    """A state dict's weights must be a mapping of names to tensors, all finite: a
+    CheckpointError naming `source` otherwise (NaN weights would end in the alignment's
+    SVD, far from the file)."""
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{source}: its 'model' entry is a {type(state).__name__}, not a state dict of "
+                              f"names and tensors")
+    for key, value in state.items():
+        if not isinstance(key, str) or not torch.is_tensor(value):
+            raise CheckpointError(f"{source}: its 'model' entry holds {key!r}: {type(value).__name__}; a state dict "
+                                  f"maps names (text) to tensors")
+    bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise CheckpointError(f"non-finite weights in {source}: {len(bad)} tensors hold NaN or inf "
+                              f"({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''})")
+    return state
+
+
 def model_from_checkpoint(path_or_checkpoint, backend=None, source=None):
     """(Registration model with the checkpoint's weights, its TrainConfig), from a path
     or an already loaded checkpoint dict."""
@@ -160,6 +178,7 @@ def model_from_checkpoint(path_or_checkpoint, backend=None, source=None):
     else:
         ckpt = path_or_checkpoint
     config = checkpoint_config(ckpt, source or "the checkpoint")
+    check_weights(ckpt["model"], source or "the checkpoint")
     if backend:
         config.backend = backend
     model = build_model(config)
@@ -241,16 +260,32 @@ def released_encoder_state(state):
     return out
 
 
-def load_released_encoder(path_or_checkpoint, backend="auto"):
+def load_released_encoder(path_or_checkpoint, backend="auto", source=None):
     """A GAVEEncoder (released defaults) with the weights of a released checkpoint; a
-    missing or misshapen weight is an error naming it."""
-    ckpt = read_released(path_or_checkpoint) if isinstance(path_or_checkpoint, str) else path_or_checkpoint
+    missing, misshapen or non-finite weight is an error naming it and the file (`source`
+    where a loaded dict is given)."""
+    if isinstance(path_or_checkpoint, str):
+        source = source or path_or_checkpoint
+        ckpt = read_released(path_or_checkpoint)
+    else:
+        ckpt = path_or_checkpoint
+    source = source or "the checkpoint"
     if not isinstance(ckpt, dict) or "model" not in ckpt:
-        raise CheckpointError("a released GAVE checkpoint is a dict with a 'model' state dict")
+        raise CheckpointError(f"{source}: a released GAVE checkpoint is a dict with a 'model' state dict")
+    try:
+        state = released_encoder_state(check_weights(ckpt["model"], source))
+    except CheckpointError as e:
+        if source in str(e):
+            raise
+        raise CheckpointError(f"{source}: {e}") from None
     encoder = GAVEEncoder(backend=backend)
-    missing, unexpected = encoder.load_state_dict(released_encoder_state(ckpt["model"]), strict=False)
+    try:
+        missing, unexpected = encoder.load_state_dict(state, strict=False)
+    except RuntimeError as e:  # a weight of the wrong shape
+        detail = " ".join(str(e).split("\n")[1:]).strip() or first_line(e)  # the lines naming the weights
+        raise CheckpointError(f"{source}: does not fit the GAVE encoder: {detail[:500]}") from None
     if missing or unexpected:
-        raise CheckpointError(f"checkpoint does not fit the GAVE encoder: missing {missing}, unexpected {unexpected}")
+        raise CheckpointError(f"{source}: does not fit the GAVE encoder: missing {missing}, unexpected {unexpected}")
     return encoder
 
 
@@ -267,4 +302,4 @@ def load_model(path, backend="auto"):
         except CheckpointError as theirs:
             raise CheckpointError(f"{path} is neither a gave.train checkpoint ({ours}) nor a released GAVE "
                                   f"checkpoint ({theirs})") from None
-    return Registration(load_released_encoder(released, backend=backend))
+    return Registration(load_released_encoder(released, backend=backend, source=path))

@@ -11,7 +11,7 @@ import os
 import sys
 
 from . import evaluate, open3d_baselines
-from .checkpoint import LAST, pick_device
+from .checkpoint import LAST, load_model, pick_device
 from .clone import COMMITTED_GAVE_64
 from .config import DataConfig, TrainConfig, device_flag, whole_number
 from .errors import add_debug_flag, reported
@@ -50,6 +50,8 @@ def main(argv=None):
         print(f"[demo] the row '{PRETRAINED_ROW}' needs a clone of the repository: {PRETRAINED} is not beside "
               f"this installation (pass --pretrained PATH to evaluate another checkpoint)", file=sys.stderr)
         args.pretrained = ""
+    if args.pretrained:
+        load_model(args.pretrained)  # a bad file is named before the training, not after it
     config = TrainConfig(model="gave", fusion="llt", data=DataConfig(dataset="synthetic", size=args.size,
                                                                       scenes=args.scenes, pairs_per_scene=8),
                          batch_size=args.batch_size, steps=args.steps, device=args.device, seed=args.seed, out=run,

@@ -26,12 +26,16 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
-from .checkpoint import (LAST, CheckpointError, build_model, checkpoint_config, load_checkpoint, pick_device,
-                         remove_stale_temporaries, save_atomic, training_checkpoint)
+from .checkpoint import (LAST, CheckpointError, build_model, check_weights, checkpoint_config, load_checkpoint,
+                         pick_device, remove_stale_temporaries, save_atomic, training_checkpoint)
 from .config import RESUMABLE, ConfigError, add_arguments, config_from, given_values
 from .data import InMemory, build_dataset
 from .errors import UserError, add_debug_flag, first_line, reported
 from .run_folder import owned
+
+class Diverged(UserError):
+    """The loss or the weights became non-finite: the run cannot go on as configured."""
+
 
 def _step_generator(config, step, rank):
     # The alignment's random subsets depend only on (seed, step, rank): resumable exactly.
@@ -249,6 +253,7 @@ def _train(config, progress, dataset, checkpoint):
                                  weight_decay=config.weight_decay)
     step = 0
     if ckpt is not None:
+        check_weights(ckpt["model"], last)
         try:
             model.load_state_dict(ckpt["model"])
             optimiser.load_state_dict(ckpt["optimizer"])
@@ -290,7 +295,11 @@ def _train(config, progress, dataset, checkpoint):
     try:
         if step < config.steps:
             for step_now, batch in batches(dataset, config, world, rank, step):
-                out = training_step(net, optimiser, to_device(batch, device), config, step_now, rank)
+                try:
+                    out = training_step(net, optimiser, to_device(batch, device), config, step_now, rank)
+                except (FloatingPointError, torch.linalg.LinAlgError) as e:  # diverged: NaN loss or weights
+                    raise Diverged(f"the loss is nan at step {step_now + 1} ({first_line(e)}): the training "
+                                   f"diverged; lower --lr ({config.lr:g}) or check the data") from e
                 loss = out["loss"]
                 step = step_now + 1
                 done_samples += config.batch_size * world

@@ -186,7 +186,9 @@ def test_released_checkpoint_loads_and_matches_the_formulas(tmp_path):
 def test_checkpoint_with_wrong_shapes_is_refused():
     state = _released_state()
     state["module.encode.dconv.6.weight"] = torch.randn(10, 256, 3, 3)
-    with pytest.raises(RuntimeError, match="dconv.6.weight"):
+    from gave.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match="does not fit the GAVE encoder: size mismatch for dconv.6.weight"):
         load_released_encoder({"model": state})
 
 

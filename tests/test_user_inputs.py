@@ -437,3 +437,70 @@ def test_train_demo_and_compare_check_out_before_the_work(tmp_path, module, args
     done = _cli(module, *args, "--out", out)
     _one_line_error(done, f"--out {out}: is below", status=1)
     assert "[demo] 1/2" not in done.stderr and "[compare] 1/" not in done.stderr
+
+
+# --- 12-13. checkpoints: a malformed released .pkl and non-finite weights are named; a
+# diverging run says so
+
+def _bad_pkls(tmp_path):
+    import torch
+
+    from .test_gave import _released_state
+
+    wrong_shape = _released_state()
+    wrong_shape["module.encode.dconv.6.weight"] = torch.randn(10, 256, 3, 3)
+    nan = _released_state()
+    nan["module.encode.dconv.6.weight"][0] = float("nan")
+    cases = {"list.pkl": ({"model": [1, 2]}, "its 'model' entry is a list, not a state dict"),
+             "int_keys.pkl": ({"model": {1: torch.zeros(2)}}, "holds 1: Tensor; a state dict maps names"),
+             "shape.pkl": ({"model": wrong_shape}, "does not fit the GAVE encoder: size mismatch for dconv.6.weight"),
+             "nan.pkl": ({"model": nan}, "non-finite weights in")}
+    for name, (obj, _) in cases.items():
+        torch.save(obj, tmp_path / name)
+    return {str(tmp_path / name): words for name, (_, words) in cases.items()}
+
+
+def test_malformed_released_checkpoints_are_named_errors(tmp_path):
+    from gave.checkpoint import CheckpointError, load_model
+
+    for path, words in _bad_pkls(tmp_path).items():
+        with pytest.raises(CheckpointError) as info:
+            load_model(path)
+        assert path in str(info.value) and words in str(info.value), str(info.value)
+
+
+def test_non_finite_weights_of_a_training_checkpoint_are_named(tmp_path):
+    import torch
+
+    from gave.checkpoint import CheckpointError, LAST, load_model, save_atomic
+    from gave.train import train
+
+    path = _trained(tmp_path, "run")
+    ckpt = torch.load(path, weights_only=True)
+    key = next(k for k, v in ckpt["model"].items() if v.is_floating_point())
+    ckpt["model"][key].view(-1)[0] = float("nan")
+    save_atomic(ckpt, path)
+    with pytest.raises(CheckpointError, match=rf"non-finite weights in {path}: 1 tensors hold NaN or inf \({key}\)"):
+        load_model(path)
+    with pytest.raises(CheckpointError, match=rf"non-finite weights in .*{LAST}"):  # nor resumed
+        train(_tiny(os.path.dirname(path), steps=2, resume=True), progress=False)
+
+
+def test_a_diverging_run_says_the_loss_is_nan_at_its_step(tmp_path):
+    from gave.train import Diverged, train
+
+    with pytest.raises(Diverged, match=r"the loss is nan at step 2 .*lower --lr \(1e\+30\)"):
+        train(_tiny(tmp_path / "run", steps=3, lr=1e30), progress=False)
+
+
+def test_bad_checkpoints_are_one_line_in_evaluate_and_before_the_demo_trains(tmp_path):
+    bad = _bad_pkls(tmp_path)
+    paths = list(bad)
+    good = _trained(tmp_path, "good")
+    done = _cli("gave.evaluate", "--checkpoint", f"good={good}", "--checkpoint", f"bad={paths[0]}", "--baselines", "",
+                "--size", "16", "--device", "cpu", "--out", str(tmp_path / "eval"))
+    _one_line_error(done, paths[0], bad[paths[0]])
+    done = _cli("gave.demo", "--pretrained", paths[2], "--steps", "1", "--size", "16", "--device", "cpu",
+                "--out", str(tmp_path / "demo"))
+    _one_line_error(done, paths[2], "does not fit", status=1)
+    assert "[demo] 1/2" not in done.stderr and not (tmp_path / "demo" / "train").exists()
