@@ -20,6 +20,17 @@ def first_line(e):
     return lines[0][:300] if lines else type(e).__name__
 
 
+def user_message(e):
+    """An expected error's message; for one that a DataLoader worker raised, the worker's
+    own message (torch re-raises it with "Caught X in DataLoader worker process N" and the
+    worker's traceback as its message, whose last line is the original one)."""
+    text = str(e)
+    if text.startswith("Caught ") and "Original Traceback" in text:
+        last = text.rstrip().splitlines()[-1]
+        return last.split(": ", 1)[1] if ": " in last else last
+    return text
+
+
 def debug_wanted(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     return "--debug" in argv or os.environ.get(ENV_DEBUG) == "1"
@@ -63,7 +74,7 @@ def reported(prog):
             except (UserError, FileNotFoundError, FileExistsError) as e:
                 if debug_wanted(argv):
                     raise
-                print(f"{prog}: error: {e}", file=sys.stderr)
+                print(f"{prog}: error: {user_message(e)}", file=sys.stderr)
                 sys.exit(1)
         return run
     return wrap

@@ -504,3 +504,22 @@ def test_bad_checkpoints_are_one_line_in_evaluate_and_before_the_demo_trains(tmp
                 "--out", str(tmp_path / "demo"))
     _one_line_error(done, paths[2], "does not fit", status=1)
     assert "[demo] 1/2" not in done.stderr and not (tmp_path / "demo" / "train").exists()
+
+
+# --- 14. a data error in a DataLoader worker: the same one line as without workers
+
+def test_a_data_error_in_a_loader_worker_is_the_same_one_line(tmp_path):
+    from .test_data import _write_threedmatch
+
+    seq = _write_threedmatch(tmp_path / "data", n=3)
+    for depth in seq.glob("*.depth.png"):
+        Image.fromarray(np.zeros(np.asarray(Image.open(depth)).shape, np.uint16)).save(depth)
+    args = ["--dataset", "3dmatch", "--root", str(tmp_path / "data"), "--spacing", "1", "--size", "16",
+            "--batch-size", "1", "--steps", "1", "--device", "cpu", "--out", str(tmp_path / "run")]
+    lines = []
+    for workers in ("0", "1"):
+        done = _cli("gave.train", *args, "--workers", workers)
+        _one_line_error(done, "depth at 0.0% of the pixels", status=1)
+        assert "DataLoader worker" not in done.stderr
+        lines.append([line for line in done.stderr.splitlines() if "error" in line][0])
+    assert lines[0] == lines[1]
