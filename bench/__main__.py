@@ -19,7 +19,7 @@ import sys
 
 import importlib.util
 
-from gave.config import whole_number
+from gave.config import MAX_SIZE, whole_number
 from gave.models import MODELS
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -147,7 +147,7 @@ def _parser():
     ev.add_argument("--root", default=SEVEN_SCENES,
                     help="an RGB-D sequence in the 3DMatch layout (default: the shared 7-Scenes frames)")
     ev.add_argument("--frames", type=_frames, default="0.7:1", help="the held-out part of the sequence")
-    ev.add_argument("--size", type=whole_number(16), default=128)
+    ev.add_argument("--size", type=whole_number(16, MAX_SIZE), default=128)
     ev.add_argument("--limit", type=whole_number(1), default=None, help="the first N pairs only")
     ev.add_argument("--batch-size", type=whole_number(1), default=8)
     ev.add_argument("--baseline", default=None, metavar="JSON",
@@ -159,7 +159,7 @@ def _parser():
     tr.add_argument("--root", default=SEVEN_SCENES,
                     help="an RGB-D sequence in the 3DMatch layout (default: the shared 7-Scenes frames)")
     tr.add_argument("--frames", type=_frames, default="0:0.7", help="the training part of the sequence")
-    tr.add_argument("--size", type=whole_number(16), default=128)
+    tr.add_argument("--size", type=whole_number(16, MAX_SIZE), default=128)
     tr.add_argument("--batch-size", type=whole_number(1), default=8)
     tr.add_argument("--model", default="gave", choices=MODELS)
     tr.add_argument("--workers", type=whole_number(0), default=4, help="data-loading processes of the real loader")

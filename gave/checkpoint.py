@@ -51,14 +51,18 @@ def pick_device(name, local_rank=0):
     problem = check_device(name)
     if problem:
         raise ConfigError(f"--device: {problem}")
+    given = name
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda":
         name = f"cuda:{local_rank}"
     device = torch.device(name)
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"--device {name}: no CUDA device is visible (torch {torch.__version__}, "
+        raise ConfigError(f"--device {given}: no CUDA device is visible (torch {torch.__version__}, "
                           f"CUDA {torch.version.cuda or 'not built'})")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ConfigError(f"--device {given}: torch sees {torch.cuda.device_count()} CUDA devices (cuda:0 to "
+                          f"cuda:{torch.cuda.device_count() - 1})")
     return device
 
 

@@ -22,7 +22,7 @@ import torch
 from . import evaluate, open3d_baselines
 from .checkpoint import LAST, load_model, pick_device
 from .clone import SEVEN_SCENES
-from .config import DataConfig, TrainConfig, device_flag, whole_number
+from .config import MAX_SIZE, DataConfig, TrainConfig, device_flag, whole_number
 from .data import InMemory, build_dataset
 from .errors import add_debug_flag, reported
 from .run_folder import require_writable
@@ -165,7 +165,7 @@ def _parser():
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--steps", type=whole_number(1), default=300)
     p.add_argument("--batch-size", type=whole_number(1), default=8)
-    p.add_argument("--size", type=whole_number(16), default=128)
+    p.add_argument("--size", type=whole_number(16, MAX_SIZE), default=128)
     p.add_argument("--device", type=device_flag, default="auto", help="auto | cpu | cuda | cuda:N")
     p.add_argument("--amp", action="store_true")
     p.add_argument("--runs", default="runs/compare", help="checkpoints and training logs")

@@ -59,6 +59,12 @@ def _check_intrinsics(text):
     return None
 
 
+# Bounds beyond which no run fits in memory: the pairs' tensors grow with size squared
+# (a 4096x4096 pair is 0.5 GiB before the encoder's activations, many times that), GAVE's
+# grid layers with n_grid (the paper uses 2 to 4; 64 bins make its geometric layers 20x
+# the released model's). Within them a run that still does not fit is named by
+# gave.train's out-of-memory error, which says what to lower.
+MAX_SIZE, MAX_N_GRID = 4096, 64
 DATASETS = ("synthetic", "scannet", "3dmatch", "tum")
 # The split names of the datasets that have splits; the recorded sequences (3dmatch, tum)
 # have none (--frames takes a part of each) and accept any of these.
@@ -87,8 +93,8 @@ class DataConfig:
     split: str = _option("train", "synthetic: train | test; scannet: train | valid | test | all", choices=ALL_SPLITS)
     frames: str = _option("0:1", "fraction range of each sequence's frames, e.g. 0:0.7", check=check_frames)
     spacing: int = _option(20, "frames between the two views of a pair", low=1)
-    size: int = _option(128, "square image size, a multiple of 8", low=16, check=lambda v: None if v % 8 == 0
-                        else f"must be a multiple of 8, got {v}")
+    size: int = _option(128, "square image size, a multiple of 8", low=16, high=MAX_SIZE,
+                        check=lambda v: None if v % 8 == 0 else f"must be a multiple of 8, got {v}")
     scenes: int = _option(64, "synthetic: scenes", low=1)
     pairs_per_scene: int = _option(8, "synthetic: pairs a scene", low=1)
     intrinsics: Optional[str] = _option(None, "fx,fy,cx,cy of a TUM sequence whose folder name names no camera",
@@ -101,7 +107,7 @@ class TrainConfig:
     # model
     model: str = _option("gave", "gave | urr-rgb | urr-rgbd (UR&R's RGB and RGB-D encoders)", choices=MODELS)
     fusion: str = _option("llt", "GAVE's fusion strategy", choices=FUSIONS)
-    n_grid: int = _option(3, "GAVE: depth bins of the bilateral grids", low=1)
+    n_grid: int = _option(3, "GAVE: depth bins of the bilateral grids", low=1, high=MAX_N_GRID)
     n_group: int = _option(16, "GAVE: channel groups of the LLT layers (divides 64)", low=1,
                            check=lambda v: None if 64 % v == 0 else f"must divide 64, got {v}")
     scales: int = _option(2, "GAVE: scales of LLT fusion", low=1, high=3)
@@ -317,22 +323,31 @@ def _flag_type(f):
 
 
 def device_flag(text):
-    """An argparse type for --device: auto, cpu, cuda or cuda:N."""
+    """An argparse type for --device: auto, cpu, cuda or cuda:N, CUDA only where torch
+    sees it (a usage error, exit status 2, like every option's)."""
     problem = check_device(text)
     if problem:
         raise argparse.ArgumentTypeError(problem)
+    from .checkpoint import pick_device  # imported here: gave.checkpoint imports this module
+
+    try:
+        pick_device(text)
+    except ConfigError as e:  # argparse names the flag itself
+        raise argparse.ArgumentTypeError(str(e).removeprefix(f"--device {text}: ")) from None
     return text
 
 
-def whole_number(low):
-    """An argparse type: a whole number >= low (an argparse error naming the flag otherwise)."""
+def whole_number(low, high=None):
+    """An argparse type: a whole number >= low (and <= high where given; an argparse error
+    naming the flag otherwise)."""
     def parse(text):
         try:
             value = int(text)
         except ValueError:
             value = None
-        if value is None or value < low:
-            raise argparse.ArgumentTypeError(f"expected a whole number >= {low}, got {text!r}")
+        if value is None or value < low or (high is not None and value > high):
+            within = f">= {low}" if high is None else f"from {low} to {high}"
+            raise argparse.ArgumentTypeError(f"expected a whole number {within}, got {text!r}")
         return value
     return parse
 

@@ -13,7 +13,7 @@ import sys
 from . import evaluate, open3d_baselines
 from .checkpoint import LAST, load_model, pick_device
 from .clone import COMMITTED_GAVE_64
-from .config import DataConfig, TrainConfig, device_flag, whole_number
+from .config import MAX_SIZE, DataConfig, TrainConfig, device_flag, whole_number
 from .errors import add_debug_flag, reported
 from .run_folder import require_writable
 from .train import train
@@ -30,7 +30,7 @@ def main(argv=None):
     p.add_argument("--out", default="runs/demo", help="checkpoint, logs and result tables go here")
     p.add_argument("--steps", type=whole_number(1), default=150)
     p.add_argument("--batch-size", type=whole_number(1), default=4)
-    p.add_argument("--size", type=whole_number(16), default=64, help="square image size (a multiple of 8)")
+    p.add_argument("--size", type=whole_number(16, MAX_SIZE), default=64, help="square image size (a multiple of 8)")
     p.add_argument("--scenes", type=whole_number(1), default=24, help="synthetic training scenes")
     p.add_argument("--eval-scenes", type=whole_number(1), default=12, help="held-out synthetic scenes")
     p.add_argument("--device", type=device_flag, default="auto", help="auto | cpu | cuda | cuda:N")

@@ -33,6 +33,10 @@ from .data import InMemory, build_dataset
 from .errors import UserError, add_debug_flag, first_line, reported
 from .run_folder import owned
 
+class OutOfMemory(UserError):
+    """The run does not fit in the device's memory; the message says what to lower."""
+
+
 class Diverged(UserError):
     """The loss or the weights became non-finite: the run cannot go on as configured."""
 
@@ -219,7 +223,14 @@ def train(config, progress=True, dataset=None, checkpoint=None):
     for the run (gave.run_folder): a second run into it is refused."""
     rank = int(os.environ.get("RANK", "0"))
     with owned(config.out) if rank == 0 else contextlib.nullcontext():
-        return _train(config, progress, dataset, checkpoint)
+        try:
+            return _train(config, progress, dataset, checkpoint)
+        except (RuntimeError, MemoryError) as e:  # torch.OutOfMemoryError is a RuntimeError
+            if not (isinstance(e, (torch.OutOfMemoryError, MemoryError)) or "can't allocate memory" in str(e)):
+                raise
+            raise OutOfMemory(f"out of memory ({first_line(e)}): lower --batch-size ({config.batch_size}), --size "
+                              f"({config.data.size})" + (f" or --n-grid ({config.n_grid})" if config.model == "gave"
+                                                         else "")) from e
 
 
 def _train(config, progress, dataset, checkpoint):
@@ -361,6 +372,10 @@ def main(argv=None):
         parser.error(str(e))
     if config.resume and config.overwrite:
         parser.error("--resume continues a run and --overwrite starts one again: pass one of them")
+    try:
+        pick_device(config.device, int(os.environ.get("LOCAL_RANK", "0")))  # a usage error, before any work
+    except ConfigError as e:
+        parser.error(str(e))
     try:
         # Rank 0 owns the folder before it reads the checkpoint it resumes (train() holds it again).
         with owned(config.out) if int(os.environ.get("RANK", "0")) == 0 else contextlib.nullcontext():

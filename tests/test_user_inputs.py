@@ -523,3 +523,53 @@ def test_a_data_error_in_a_loader_worker_is_the_same_one_line(tmp_path):
         assert "DataLoader worker" not in done.stderr
         lines.append([line for line in done.stderr.splitlines() if "error" in line][0])
     assert lines[0] == lines[1]
+
+
+# --- 15. --device cuda without CUDA is a usage error; sizes beyond memory are bounded or named
+
+@pytest.mark.parametrize("module, args, words", [
+    ("gave.train", ["--device", "cuda"], ["--device cuda", "no CUDA device is visible"]),
+    ("gave.evaluate", ["--device", "cuda:0"], ["--device", "no CUDA device is visible"]),
+    ("gave.train", ["--n-grid", "1000000"], ["--n-grid", "must be <= 64"]),
+    ("gave.train", ["--size", "100000"], ["--size", "must be <= 4096"]),
+    ("gave.demo", ["--size", "100000"], ["--size", "from 16 to 4096"]),
+])
+def test_devices_and_sizes_beyond_the_machine_are_usage_errors(module, args, words):
+    import torch
+
+    if "cuda" in " ".join(args) and torch.cuda.is_available():
+        pytest.skip("CUDA is visible here")
+    _one_line_error(_cli(module, *args), *words, status=2)
+
+
+@pytest.mark.parametrize("error", ["cuda", "cpu"])
+def test_running_out_of_memory_says_what_to_lower(tmp_path, monkeypatch, error):
+    import torch
+
+    import gave.train as gave_train
+
+    def no_memory(*args, **kwargs):
+        if error == "cuda":
+            raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 40.00 GiB")
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:117] data. DefaultCPUAllocator: can't allocate memory: "
+                           "you tried to allocate 42949672960 bytes")
+
+    monkeypatch.setattr(gave_train, "training_step", no_memory)
+    with pytest.raises(gave_train.OutOfMemory, match=r"out of memory \(.*allocate.*\): lower --batch-size \(2\), "
+                                                     r"--size \(16\) or --n-grid \(3\)"):
+        gave_train.train(_tiny(tmp_path / "run"), progress=False)
+    monkeypatch.setattr(gave_train, "training_step", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("other")))
+    with pytest.raises(RuntimeError, match="^other$"):  # other errors are not called memory
+        gave_train.train(_tiny(tmp_path / "run2"), progress=False)
+
+
+def test_a_cuda_index_beyond_the_visible_devices_is_named():
+    import torch
+
+    from gave.checkpoint import pick_device
+    from gave.config import ConfigError
+
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device visible (the CPU-only case is covered by the usage-error test)")
+    with pytest.raises(ConfigError, match=rf"--device cuda:{torch.cuda.device_count()}: torch sees"):
+        pick_device(f"cuda:{torch.cuda.device_count()}")
