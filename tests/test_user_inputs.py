@@ -573,3 +573,30 @@ def test_a_cuda_index_beyond_the_visible_devices_is_named():
         pytest.skip("no CUDA device visible (the CPU-only case is covered by the usage-error test)")
     with pytest.raises(ConfigError, match=rf"--device cuda:{torch.cuda.device_count()}: torch sees"):
         pick_device(f"cuda:{torch.cuda.device_count()}")
+
+
+# --- 16. bench's baselines and comparisons: named errors
+
+def test_bench_baselines_that_are_missing_or_lack_rows_are_named(tmp_path):
+    import json
+
+    from bench.__main__ import _read_baseline
+
+    no_rows = tmp_path / "no_rows.json"
+    no_rows.write_text(json.dumps({"system": {}}))
+    not_json = tmp_path / "not.json"
+    not_json.write_text("{")
+    for command, path, words in (("bench op", tmp_path / "none.json", "bench op: --baseline: no file"),
+                                 ("bench op", no_rows, "has no 'rows': not a results JSON of bench op"),
+                                 ("bench train", no_rows, "has no 'rows', 'stages'"),
+                                 ("bench evaluate", no_rows, "has no 'stages', 'wall_s', 'metrics'"),
+                                 ("bench op", not_json, "is not a results JSON")):
+        with pytest.raises(SystemExit) as info:
+            _read_baseline(command, str(path))
+        assert words in str(info.value) and str(path) in str(info.value)
+    done = _cli("bench", "op", "--configs", "llt", "--baseline", str(no_rows), "--out", str(tmp_path / "out"))
+    assert done.returncode == 1 and "Traceback" not in done.stderr and "has no 'rows'" in done.stderr
+    done = _cli("bench", "identity", "--compare", str(tmp_path / "old.json"), str(tmp_path / "new.json"))
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert f"bench identity: --compare: no file {tmp_path / 'old.json'}" in done.stderr
+    assert not (tmp_path / "out").exists()
