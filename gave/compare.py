@@ -199,16 +199,20 @@ def run(argv=None):
         parser.error(f"argument --size: must be a multiple of 8, got {args.size}")
     datasets = [d for d in args.datasets.split(",") if d]
     methods = [m for m in args.methods.split(",") if m]
-    bad = [d for d in datasets if d not in DATASETS] + [m for m in methods if m not in METHODS]
-    if bad:
-        raise SystemExit(f"unknown datasets/methods {bad}; datasets {list(DATASETS)}, methods {list(METHODS)}")
+    for flag, names, known in (("--datasets", datasets, DATASETS), ("--methods", methods, METHODS)):
+        bad = [n for n in names if n not in known]
+        if bad or (flag == "--datasets" and not names) or len(set(names)) < len(names):
+            parser.error(f"argument {flag}: {f'unknown {bad}; ' if bad else ''}expected distinct names from "
+                         f"{list(known)}, got {','.join(names)!r}")
     if "7scenes" in datasets and not os.path.isdir(args.root_7scenes):
         raise SystemExit(f"7scenes: the sequence is not at {args.root_7scenes}; pass --7scenes-root "
                          "or --datasets synthetic")
     try:
         seeds = [int(s) for s in args.seeds.split(",")]
     except ValueError:
-        parser.error(f"argument --seeds: expected whole numbers separated by commas, got {args.seeds!r}")
+        seeds = []
+    if not seeds or min(seeds) < 0 or len(set(seeds)) < len(seeds):
+        parser.error(f"argument --seeds: expected distinct whole numbers >= 0 separated by commas, got {args.seeds!r}")
     if args.baselines is None:
         baselines = ["sift", "identity"] + (list(open3d_baselines.NAMES) if open3d_baselines.available() else [])
     else:
@@ -216,12 +220,16 @@ def run(argv=None):
     unknown = [b for b in baselines if b not in BASELINE_ROWS]
     if unknown:
         parser.error(f"argument --baselines: unknown {unknown}; choose from {list(BASELINE_ROWS)}")
+    if len(set(baselines)) < len(baselines):
+        parser.error(f"argument --baselines: each once, got {args.baselines!r}")
     if any(b in open3d_baselines.NAMES for b in baselines):
         try:
             open3d_baselines.require()
         except ImportError as e:
             parser.error(f"argument --baselines: {e}")
     device = pick_device(args.device)
+    if args.amp and device.type != "cuda":
+        parser.error(f"argument --amp: needs a CUDA device (bfloat16 autocast), not {device}")
     for folder, option in ((args.out, "--out"), (args.runs, "--runs")):  # before the work, not after it
         require_writable(folder, option)
     records, per_pair = [], {}

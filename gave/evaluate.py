@@ -350,6 +350,11 @@ def run(argv=None):
     except ConfigError as e:
         parser.error(str(e))
     full = args.open3d_resolution == "full" and any(b in open3d_baselines.NAMES for b in baselines)
+    if args.open3d_resolution == "full" and not full:  # an option nothing here would use
+        parser.error(f"--open3d-resolution full: no Open3D baseline ({', '.join(open3d_baselines.NAMES)}) is in "
+                     f"--baselines")
+    if not checkpoints and (args.alignment != "boost" or args.backend != "auto"):
+        parser.error("--alignment and --backend choose how checkpoints run: give --checkpoint, or leave them out")
     if full and data.dataset == "synthetic":
         parser.error("--open3d-resolution full: the synthetic pairs exist at the evaluation size only")
     device = pick_device(args.device)

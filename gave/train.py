@@ -373,9 +373,11 @@ def main(argv=None):
     if config.resume and config.overwrite:
         parser.error("--resume continues a run and --overwrite starts one again: pass one of them")
     try:
-        pick_device(config.device, int(os.environ.get("LOCAL_RANK", "0")))  # a usage error, before any work
+        device = pick_device(config.device, int(os.environ.get("LOCAL_RANK", "0")))  # usage errors, before any work
     except ConfigError as e:
         parser.error(str(e))
+    if config.amp and device.type != "cuda":
+        parser.error(f"--amp needs a CUDA device (bfloat16 autocast), not {device}")
     try:
         # Rank 0 owns the folder before it reads the checkpoint it resumes (train() holds it again).
         with owned(config.out) if int(os.environ.get("RANK", "0")) == 0 else contextlib.nullcontext():

@@ -49,9 +49,10 @@ def test_a_rerun_does_not_overwrite_the_runs_unasked(tmp_path):
     compare.run(argv + ["--overwrite"])
 
 
-def test_unknown_method_is_refused():
-    with pytest.raises(SystemExit, match="unknown"):
+def test_unknown_method_is_refused(capsys):
+    with pytest.raises(SystemExit) as e:
         compare.run(["--methods", "gave,resnet", "--datasets", "synthetic"])
+    assert e.value.code == 2 and "argument --methods: unknown ['resnet']" in capsys.readouterr().err
 
 
 def test_unknown_baseline_is_a_usage_error(capsys):

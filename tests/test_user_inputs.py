@@ -600,3 +600,42 @@ def test_bench_baselines_that_are_missing_or_lack_rows_are_named(tmp_path):
     assert done.returncode == 1 and "Traceback" not in done.stderr
     assert f"bench identity: --compare: no file {tmp_path / 'old.json'}" in done.stderr
     assert not (tmp_path / "out").exists()
+
+
+# --- every option's range where it is parsed: nothing accepted fails after the work starts
+
+@pytest.mark.parametrize("argv, words", [
+    (["--datasets", "synthetic,synthetic"], "argument --datasets: expected distinct names"),
+    (["--datasets", "synthetic", "--methods", "gave,gave"], "argument --methods: expected distinct names"),
+    (["--datasets", "synthetic", "--seeds", "0,-1"], "argument --seeds: expected distinct whole numbers >= 0"),
+    (["--datasets", "synthetic", "--seeds", "1,1"], "argument --seeds"),
+    (["--datasets", "synthetic", "--baselines", "sift,sift"], "argument --baselines: each once"),
+    (["--datasets", "synthetic", "--amp", "--device", "cpu"], "argument --amp: needs a CUDA device"),
+])
+def test_compare_options_are_checked_before_any_training(capsys, argv, words):
+    from gave import compare
+
+    with pytest.raises(SystemExit) as info:
+        compare.run(argv + ["--runs", "/proc/never-made", "--out", "/proc/never-made"])
+    assert info.value.code == 2 and words in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--baselines", "identity", "--open3d-resolution", "full"], "--open3d-resolution full: no Open3D baseline"),
+    (["--baselines", "identity", "--backend", "reference"], "--alignment and --backend choose how checkpoints run"),
+    (["--baselines", "identity", "--alignment", "train"], "--alignment and --backend choose how checkpoints run"),
+])
+def test_evaluate_options_nothing_would_use_are_refused(capsys, argv, words):
+    from gave import evaluate
+
+    with pytest.raises(SystemExit) as info:
+        evaluate.run(argv + ["--size", "16", "--device", "cpu", "--out", "/proc/never-made"])
+    assert info.value.code == 2 and words in capsys.readouterr().err
+
+
+def test_train_amp_without_cuda_and_bench_encoder_sizes_are_usage_errors():
+    import torch
+
+    if not torch.cuda.is_available():
+        _one_line_error(_cli("gave.train", "--amp", "--device", "cpu"), "--amp needs a CUDA device", status=2)
+    _one_line_error(_cli("bench", "encoder", "--batch", "-1"), "--batch", status=2)
