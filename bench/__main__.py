@@ -328,8 +328,8 @@ def _read_baseline(command, path, flag="--baseline", needs=None):
 
 
 # What each command's comparison with a --baseline reads of it.
-BASELINE_NEEDS = {"bench op": ("rows",), "bench train": ("rows", "stages"), "bench evaluate": ("stages", "wall_s", "metrics"),
-                  "bench identity": ("system", "digests")}
+BASELINE_NEEDS = {"bench op": ("rows",), "bench train": ("rows", "stages"),
+                  "bench evaluate": ("stages", "wall_s", "metrics"), "bench identity": ("system", "digests")}
 
 
 def run_evaluate(args):
@@ -454,8 +454,9 @@ def run_op(args):
         here = {p.label for n in names for p in op.peers(device, args.compile_reference, table[n])}
         absent = [b for b in backends if b not in here]
         if absent:  # they would measure nothing
-            sys.exit(f"bench op: --backends: {absent} cannot run here ({device.type}, configs {names}"
-                     f"{'' if args.compile_reference else ', without --compile-reference'}); available: {sorted(here)}")
+            without = "" if args.compile_reference else ", without --compile-reference"
+            sys.exit(f"bench op: --backends: {absent} cannot run here ({device.type}, configs {names}{without}); "
+                     f"available: {sorted(here)}")
     baseline = _read_baseline("bench op", args.baseline)
     info = system.describe(device)
     ceilings = op.measure_ceilings(device)

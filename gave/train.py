@@ -125,7 +125,7 @@ def check_logs(out, resume):
     if problem:
         what = "--resume" if resume else "--out"
         raise UserError(f"{what}: {path} {problem}: it is not a log this training wrote; move it away"
-                          + (" to resume with a new log, or start again with --overwrite" if resume else ""))
+                        + (" to resume with a new log, or start again with --overwrite" if resume else ""))
 
 
 def _truncate_log(path, step):

@@ -108,7 +108,7 @@ def test_config_file_then_flags(tmp_path):
     with pytest.raises(ValueError, match="'steps' must be int"):
         from_args(parser.parse_args(["--config", str(tmp_path / "bad2.yaml")]))
     nested = tmp_path / "nested.toml"
-    nested.write_text('steps = 3\n[data]\ndataset = "tum"\nsize = 64\n')
+    nested.write_text('steps = 3\n[data]\ndataset = "tum"\nroot = "frames"\nsize = 64\n')
     config = from_args(parser.parse_args(["--config", str(nested), "--spacing", "5"]))
     assert (config.steps, config.data.dataset, config.data.size, config.data.spacing) == (3, "tum", 64, 5)
 

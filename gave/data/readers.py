@@ -170,8 +170,8 @@ def associate(first, second, max_dt=TUM_MAX_DT):
     candidates = []
     for i, t in enumerate(first):
         lo, hi = np.searchsorted(ordered, [t - max_dt, t + max_dt])
-        candidates += [(abs(t - ordered[k]), i, int(order[k])) for k in range(max(lo - 1, 0), min(hi + 1, len(ordered)))
-                       if abs(t - ordered[k]) < max_dt]
+        near = range(max(lo - 1, 0), min(hi + 1, len(ordered)))
+        candidates += [(abs(t - ordered[k]), i, int(order[k])) for k in near if abs(t - ordered[k]) < max_dt]
     candidates.sort()
     used_first, used_second, pairs = set(), set(), []
     for _, i, j in candidates:
