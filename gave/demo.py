@@ -11,10 +11,11 @@ import os
 import sys
 
 from . import evaluate, open3d_baselines
-from .checkpoint import LAST, pick_device
+from .checkpoint import LAST, load_model, pick_device
 from .clone import COMMITTED_GAVE_64
-from .config import DataConfig, TrainConfig, device_flag, whole_number
+from .config import MAX_SIZE, DataConfig, TrainConfig, device_flag, whole_number
 from .errors import add_debug_flag, reported
+from .run_folder import require_writable
 from .train import train
 
 # A small GAVE trained on the real 7-Scenes frames (results/comparison-cpu-64px/README.md),
@@ -29,7 +30,7 @@ def main(argv=None):
     p.add_argument("--out", default="runs/demo", help="checkpoint, logs and result tables go here")
     p.add_argument("--steps", type=whole_number(1), default=150)
     p.add_argument("--batch-size", type=whole_number(1), default=4)
-    p.add_argument("--size", type=whole_number(16), default=64, help="square image size (a multiple of 8)")
+    p.add_argument("--size", type=whole_number(16, MAX_SIZE), default=64, help="square image size (a multiple of 8)")
     p.add_argument("--scenes", type=whole_number(1), default=24, help="synthetic training scenes")
     p.add_argument("--eval-scenes", type=whole_number(1), default=12, help="held-out synthetic scenes")
     p.add_argument("--device", type=device_flag, default="auto", help="auto | cpu | cuda | cuda:N")
@@ -41,6 +42,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.size % 8:
         p.error(f"argument --size: must be a multiple of 8, got {args.size}")
+    require_writable(args.out)  # before the training: the demo must not end in a folder it cannot write
     run = os.path.join(args.out, "train")
     if args.pretrained and not os.path.isfile(args.pretrained):
         if args.pretrained != PRETRAINED:
@@ -48,6 +50,8 @@ def main(argv=None):
         print(f"[demo] the row '{PRETRAINED_ROW}' needs a clone of the repository: {PRETRAINED} is not beside "
               f"this installation (pass --pretrained PATH to evaluate another checkpoint)", file=sys.stderr)
         args.pretrained = ""
+    if args.pretrained:
+        load_model(args.pretrained)  # a bad file is named before the training, not after it
     config = TrainConfig(model="gave", fusion="llt", data=DataConfig(dataset="synthetic", size=args.size,
                                                                       scenes=args.scenes, pairs_per_scene=8),
                          batch_size=args.batch_size, steps=args.steps, device=args.device, seed=args.seed, out=run,
