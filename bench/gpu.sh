@@ -59,6 +59,7 @@ export BILATERAL_SLICE_CUDA_ARCHS=$arch MAX_JOBS=${MAX_JOBS:-16} PYTHONUNBUFFERE
 mkdir -p "$out" && out=$(cd "$out" && pwd)
 frames="$carry/$FRAMES"
 fused_path=${FUSED_BILAGRID:+$carry/fused-bilagrid}
+export out carry fused_path  # read by build_all in its own bash (run_step)
 # A step is done once it ran to its end (whatever its tests or rows said); --resume skips those
 # that an earlier call finished on this same tree, and the build, which every machine needs.
 done_before() { [ $resume = 1 ] && [ "$1" != build ] && grep -q "^| $1 | done on $COMMIT |" "$out/gpu_run.md" 2>/dev/null; }
@@ -74,7 +75,11 @@ run_step() {  # run_step NAME SECONDS COMMAND...: timed, limited, logged
   local name=$1 limit=$2 t0=$SECONDS rc
   shift 2
   if [ $dry = 1 ]; then log "$name" "would run: (in $(pwd)) $*" "limit $limit s"; return 0; fi
-  timeout "$limit" "$@" > "$out/$name.log" 2>&1
+  if [ "$(type -t "$1")" = function ]; then  # timeout runs programs: a function goes in a child bash
+    timeout "$limit" bash -c "$(declare -f "$1"); $(printf '%q ' "$@")" > "$out/$name.log" 2>&1
+  else
+    timeout "$limit" "$@" > "$out/$name.log" 2>&1
+  fi
   rc=$?
   log "$name" "$([ $rc = 0 ] && echo ok || ([ $rc = 124 ] && echo "cut at ${limit} s" || echo "failed, exit $rc"))" "$((SECONDS - t0)) s"
   return $rc
