@@ -134,7 +134,7 @@ if wants op; then
   (cd "$carry/op-baseline" && BENCH_COMMIT=$OP_BASELINE PYTHONPATH="$clone" run_step op_baseline 150 \
     python -m bench op --device cuda --backends native --out "$out/op-baseline")
   baseline_args=()
-  [ -f "$out/op-baseline/op_cuda.json" ] && baseline_args=(--baseline "$out/op-baseline/op_cuda.json" --baseline-label "$OP_BASELINE")
+  [ $dry = 1 ] || [ -f "$out/op-baseline/op_cuda.json" ] && baseline_args=(--baseline "$out/op-baseline/op_cuda.json" --baseline-label "$OP_BASELINE")
   BENCH_COMMIT=$COMMIT PYTHONPATH="${fused_path:+$fused_path:}${PYTHONPATH:-}" run_step op 240 \
     python -m bench op --device cuda --compile-reference "${baseline_args[@]}" --out "$out"
   finished op
@@ -149,16 +149,22 @@ fi
 if wants evaluate; then
   (cd "$carry/evaluate-baseline" && BENCH_COMMIT=$EVALUATE_BASELINE PYTHONPATH="$clone" run_step evaluate_baseline 150 \
     python -m bench evaluate --device cuda --root "$frames" --checkpoint "$clone/results/comparison-gpu-128px/gave_7scenes_seed0_fp16.pt" --out "$out/evaluate-baseline")
+  baseline_args=()
+  [ $dry = 1 ] || [ -f "$out/evaluate-baseline/evaluate_cuda.json" ] &&
+    baseline_args=(--baseline "$out/evaluate-baseline/evaluate_cuda.json" --baseline-label "$EVALUATE_BASELINE")
   BENCH_COMMIT=$COMMIT run_step evaluate 150 python -m bench evaluate --device cuda --root "$frames" \
-    --baseline "$out/evaluate-baseline/evaluate_cuda.json" --baseline-label "$EVALUATE_BASELINE" --out "$out"
+    "${baseline_args[@]}" --out "$out"
   finished evaluate
 fi
 
 if wants train; then
   (cd "$carry/train-baseline" && BENCH_COMMIT=$TRAIN_BASELINE PYTHONPATH="$clone" run_step train_baseline 240 \
     python -m bench train --device cuda --root "$frames" --curve-steps 300 --out "$out/train-baseline")
+  baseline_args=()
+  [ $dry = 1 ] || [ -f "$out/train-baseline/train_cuda.json" ] &&
+    baseline_args=(--baseline "$out/train-baseline/train_cuda.json" --baseline-label "$TRAIN_BASELINE")
   BENCH_COMMIT=$COMMIT run_step train 300 python -m bench train --device cuda --root "$frames" --curve-steps 300 \
-    --profile --baseline "$out/train-baseline/train_cuda.json" --baseline-label "$TRAIN_BASELINE" --out "$out"
+    --profile "${baseline_args[@]}" --out "$out"
   finished train
 fi
 log all "done" "${SECONDS} s"

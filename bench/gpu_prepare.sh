@@ -50,8 +50,36 @@ git archive "$op_base" $parts | tar -x -C "$tmp/op-baseline"
 # The other baselines: their gave only (bench and bilateral_slice come from this clone).
 git archive "$eval_base" gave | tar -x -C "$tmp/evaluate-baseline"
 git archive "$train_base" gave | tar -x -C "$tmp/train-baseline"
-for d in evaluate-baseline train-baseline; do  # gave.config.check_frames was _check_frames before 87c8674
-  grep -q "^def check_frames" "$tmp/$d/gave/config.py" || echo "check_frames = _check_frames" >> "$tmp/$d/gave/config.py"
+# This clone's bench parses its options with the baseline's gave.config: what it reads of that
+# module and an older one lacks is added to the baseline's copy (the copy only, never committed).
+for d in evaluate-baseline train-baseline; do
+  config="$tmp/$d/gave/config.py"
+  # check_frames was _check_frames before 87c8674
+  grep -q "^def check_frames" "$config" || echo "check_frames = _check_frames" >> "$config"
+  # check_device came with 291ec3a (the same rule as today's)
+  grep -q "^def check_device" "$config" || cat >> "$config" <<'PY'
+
+
+def check_device(name):
+    import re
+    return None if re.fullmatch(r"auto|cpu|cuda(:[0-9]+)?", name) else f"expected auto, cpu, cuda or cuda:N, got {name!r}"
+PY
+  # MAX_SIZE and whole_number's upper bound came with #56
+  grep -q "^MAX_SIZE" "$config" || echo "MAX_SIZE = 4096" >> "$config"
+  grep -q "^def whole_number(low, high=None)" "$config" || cat >> "$config" <<'PY'
+_whole_number_from = whole_number
+
+
+def whole_number(low, high=None):
+    parse_low = _whole_number_from(low)
+
+    def parse(text):
+        value = parse_low(text)
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"expected a whole number from {low} to {high}, got {text!r}")
+        return value
+    return parse
+PY
 done
 cp -r "$frames" "$tmp/frames/$(basename "$frames")"
 if [ -n "$fused" ]; then
