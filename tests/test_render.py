@@ -176,6 +176,20 @@ def _fake_forward_backward(render):
         return image.shape, points.grad.shape
 
 
+@pytest.mark.parametrize("dtype", [torch.int32, torch.int64])
+def test_both_ways_to_the_runs_first_positions_agree(dtype):
+    from gave.render import _run_starts
+
+    g = torch.Generator().manual_seed(3)
+    for n, span in [(1, 1), (50, 3), (5000, 700), (5000, 1)]:
+        keys = torch.sort(torch.randint(0, span, (n,), generator=g, dtype=dtype)).values
+        position = torch.arange(n, dtype=dtype)
+        want = torch.tensor([next(i for i in range(n) if keys[i] == keys[j]) for j in range(n)] if n <= 50 else
+                            [int((keys < keys[j]).sum()) for j in range(n)], dtype=dtype)
+        for search in (True, False):
+            assert torch.equal(_run_starts(keys, position, search).to(dtype), want), (n, span, search)
+
+
 def test_the_renderer_needs_no_value_of_the_data_forward_or_backward():
     assert _fake_forward_backward(render_points) == ((2, 3, 32, 32), (2, 50, 3))
     with pytest.raises(Exception, match="nonzero|dynamic|data-dependent"):  # the check can fail
