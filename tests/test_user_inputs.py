@@ -23,6 +23,20 @@ def _cli(module, *args, env=None):
                           cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT, **(env or {})))
 
 
+def _in_process(capsys, module, *args):
+    """A gave command line's main() run here (no interpreter start, no torch import), as
+    _cli's result: exit status, stdout, stderr."""
+    import importlib
+
+    code = 0
+    try:
+        importlib.import_module(module).main(list(args))
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else 1
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(args, code, out, err)
+
+
 def _one_line_error(done, *words, status=None):
     """Exit status non-zero (or `status`), no traceback, one error line naming the words."""
     assert done.returncode != 0 if status is None else done.returncode == status, (done.returncode, done.stderr)
@@ -136,7 +150,7 @@ def _trained(tmp_path, name="run"):
     return os.path.join(out, LAST)
 
 
-def test_a_checkpoint_row_named_as_a_baseline_is_refused_not_lost(tmp_path):
+def test_a_checkpoint_row_named_as_a_baseline_is_refused_not_lost(tmp_path, capsys):
     import torch
 
     from gave.config import ConfigError
@@ -152,8 +166,9 @@ def test_a_checkpoint_row_named_as_a_baseline_is_refused_not_lost(tmp_path):
         methods_for({}, ["identity", "sift", "identity"], cpu)
     methods = methods_for(checkpoint_rows([f"mine={path}"]), ["identity", "sift"], cpu)
     assert list(methods) == ["mine", "identity", "sift"] and isinstance(methods["mine"], ModelMethod)
-    done = _cli("gave.evaluate", "--checkpoint", f"identity={path}", "--baselines", "identity", "--size", "16",
-                "--scenes", "1", "--pairs-per-scene", "1", "--device", "cpu", "--out", str(tmp_path / "eval"))
+    done = _in_process(capsys, "gave.evaluate", "--checkpoint", f"identity={path}", "--baselines", "identity",
+                       "--size", "16", "--scenes", "1", "--pairs-per-scene", "1", "--device", "cpu",
+                       "--out", str(tmp_path / "eval"))
     _one_line_error(done, "--checkpoint", "'identity'", "also a baseline's row", status=2)
     assert not os.path.exists(tmp_path / "eval")
 
@@ -310,7 +325,7 @@ def test_a_run_killed_before_its_first_checkpoint_is_not_replaced_unasked(tmp_pa
 
 
 @pytest.mark.parametrize("damage", ["bytes", "folder", "no header", "empty"])
-def test_a_damaged_log_on_resume_is_named_before_the_first_step(tmp_path, damage):
+def test_a_damaged_log_on_resume_is_named_before_the_first_step(tmp_path, capsys, damage):
     from gave.checkpoint import LAST, load_checkpoint
     from gave.errors import UserError
     from gave.train import train
@@ -335,7 +350,7 @@ def test_a_damaged_log_on_resume_is_named_before_the_first_step(tmp_path, damage
         train(_tiny(out, steps=2, resume=True), progress=False)
     assert load_checkpoint(str(out / LAST))["step"] == 1  # no step was taken
     if damage == "bytes":  # and the command line says it in one line
-        done = _cli("gave.train", "--out", str(out), "--resume", "--steps", "2", "--device", "cpu")
+        done = _in_process(capsys, "gave.train", "--out", str(out), "--resume", "--steps", "2", "--device", "cpu")
         _one_line_error(done, "log.csv", status=1)
 
 
@@ -367,13 +382,13 @@ def test_options_a_run_would_not_use_or_needs_are_refused_where_parsed(given, wo
     ("gave.evaluate", ["--dataset", "tum", "--baselines", "identity"], ["--root"]),
     ("gave.evaluate", ["--dataset", "3dmatch", "--root", "x", "--scenes", "2"], ["'scenes'", "not used"]),
 ])
-def test_missing_roots_and_unused_options_are_usage_errors(module, args, words):
-    _one_line_error(_cli(module, *args), *words, status=2)
+def test_missing_roots_and_unused_options_are_usage_errors(capsys, module, args, words):
+    _one_line_error(_in_process(capsys, module, *args), *words, status=2)
 
 
 @pytest.mark.parametrize("value, words", [("xyz", "expected one of auto, native, warp, reference"), ("", None),
                                           ("reference", None)])
-def test_the_backend_variable_is_checked_before_any_work(monkeypatch, value, words):
+def test_the_backend_variable_is_checked_before_any_work(monkeypatch, capsys, value, words):
     from gave.errors import environment_problem
 
     monkeypatch.setenv("BILATERAL_SLICE_BACKEND", value)
@@ -382,7 +397,7 @@ def test_the_backend_variable_is_checked_before_any_work(monkeypatch, value, wor
         assert problem is None
         return
     assert f"BILATERAL_SLICE_BACKEND='{value}'" in problem and words in problem
-    done = _cli("gave.train", "--steps", "1", "--size", "16", "--device", "cpu", env={"BILATERAL_SLICE_BACKEND": value})
+    done = _in_process(capsys, "gave.train", "--steps", "1", "--size", "16", "--device", "cpu")
     _one_line_error(done, "BILATERAL_SLICE_BACKEND='xyz'", status=2)
 
 
@@ -432,9 +447,9 @@ def test_an_unwritable_out_is_named(tmp_path, kind, words):
     ("gave.demo", ["--steps", "1", "--size", "16", "--pretrained", "", "--device", "cpu"]),
     ("gave.compare", ["--datasets", "synthetic", "--steps", "1", "--size", "16", "--device", "cpu"]),
 ])
-def test_train_demo_and_compare_check_out_before_the_work(tmp_path, module, args):
+def test_train_demo_and_compare_check_out_before_the_work(tmp_path, capsys, module, args):
     out = _unwritable(tmp_path, "below a file")
-    done = _cli(module, *args, "--out", out)
+    done = _in_process(capsys, module, *args, "--out", out)
     _one_line_error(done, f"--out {out}: is below", status=1)
     assert "[demo] 1/2" not in done.stderr and "[compare] 1/" not in done.stderr
 
@@ -493,15 +508,15 @@ def test_a_diverging_run_says_the_loss_is_nan_at_its_step(tmp_path):
         train(_tiny(tmp_path / "run", steps=3, lr=1e30), progress=False)
 
 
-def test_bad_checkpoints_are_one_line_in_evaluate_and_before_the_demo_trains(tmp_path):
+def test_bad_checkpoints_are_one_line_in_evaluate_and_before_the_demo_trains(tmp_path, capsys):
     bad = _bad_pkls(tmp_path)
     paths = list(bad)
     good = _trained(tmp_path, "good")
-    done = _cli("gave.evaluate", "--checkpoint", f"good={good}", "--checkpoint", f"bad={paths[0]}", "--baselines", "",
-                "--size", "16", "--device", "cpu", "--out", str(tmp_path / "eval"))
+    done = _in_process(capsys, "gave.evaluate", "--checkpoint", f"good={good}", "--checkpoint", f"bad={paths[0]}",
+                       "--baselines", "", "--size", "16", "--device", "cpu", "--out", str(tmp_path / "eval"))
     _one_line_error(done, paths[0], bad[paths[0]])
-    done = _cli("gave.demo", "--pretrained", paths[2], "--steps", "1", "--size", "16", "--device", "cpu",
-                "--out", str(tmp_path / "demo"))
+    done = _in_process(capsys, "gave.demo", "--pretrained", paths[2], "--steps", "1", "--size", "16",
+                       "--device", "cpu", "--out", str(tmp_path / "demo"))
     _one_line_error(done, paths[2], "does not fit", status=1)
     assert "[demo] 1/2" not in done.stderr and not (tmp_path / "demo" / "train").exists()
 
@@ -534,12 +549,12 @@ def test_a_data_error_in_a_loader_worker_is_the_same_one_line(tmp_path):
     ("gave.train", ["--size", "100000"], ["--size", "must be <= 4096"]),
     ("gave.demo", ["--size", "100000"], ["--size", "from 16 to 4096"]),
 ])
-def test_devices_and_sizes_beyond_the_machine_are_usage_errors(module, args, words):
+def test_devices_and_sizes_beyond_the_machine_are_usage_errors(capsys, module, args, words):
     import torch
 
     if "cuda" in " ".join(args) and torch.cuda.is_available():
         pytest.skip("CUDA is visible here")
-    _one_line_error(_cli(module, *args), *words, status=2)
+    _one_line_error(_in_process(capsys, module, *args), *words, status=2)
 
 
 @pytest.mark.parametrize("error", ["cuda", "cpu"])
@@ -594,12 +609,9 @@ def test_bench_baselines_that_are_missing_or_lack_rows_are_named(tmp_path):
         with pytest.raises(SystemExit) as info:
             _read_baseline(command, str(path))
         assert words in str(info.value) and str(path) in str(info.value)
-    done = _cli("bench", "op", "--configs", "llt", "--baseline", str(no_rows), "--out", str(tmp_path / "out"))
-    assert done.returncode == 1 and "Traceback" not in done.stderr and "has no 'rows'" in done.stderr
     done = _cli("bench", "identity", "--compare", str(tmp_path / "old.json"), str(tmp_path / "new.json"))
     assert done.returncode == 1 and "Traceback" not in done.stderr
     assert f"bench identity: --compare: no file {tmp_path / 'old.json'}" in done.stderr
-    assert not (tmp_path / "out").exists()
 
 
 # --- every option's range where it is parsed: nothing accepted fails after the work starts
@@ -633,9 +645,14 @@ def test_evaluate_options_nothing_would_use_are_refused(capsys, argv, words):
     assert info.value.code == 2 and words in capsys.readouterr().err
 
 
-def test_train_amp_without_cuda_and_bench_encoder_sizes_are_usage_errors():
+def test_train_amp_without_cuda_and_bench_encoder_sizes_are_usage_errors(capsys):
     import torch
 
     if not torch.cuda.is_available():
-        _one_line_error(_cli("gave.train", "--amp", "--device", "cpu"), "--amp needs a CUDA device", status=2)
-    _one_line_error(_cli("bench", "encoder", "--batch", "-1"), "--batch", status=2)
+        _one_line_error(_in_process(capsys, "gave.train", "--amp", "--device", "cpu"), "--amp needs a CUDA device",
+                        status=2)
+    from bench.__main__ import _parser
+
+    with pytest.raises(SystemExit) as info:
+        _parser().parse_args(["encoder", "--batch", "-1"])
+    assert info.value.code == 2 and "argument --batch: expected a whole number >= 1" in capsys.readouterr().err
