@@ -49,7 +49,8 @@ def axis_tap(x: int, size: int, cells: int, one: Any):
 
 @wp.func
 def depth_taps(guide: Any, GD: int, llt: int):
-    """(i0, i1, w0, w1, dw0, dw1) on the depth axis; dw = d weight / d guide."""
+    """(i0, i1, w0, w1, dw0, dw1) on the depth axis; dw = d weight / d z, the slope in the
+    depth position z (the guide gradient takes z's slope GD once, at its end)."""
     one = type(guide)(1.0)
     zero = type(guide)(0.0)
     gd = type(guide)(GD)
@@ -73,11 +74,11 @@ def depth_taps(guide: Any, GD: int, llt: int):
             if k >= 0:
                 i0 = k
                 w0 = one - t
-                dw0 = -gd
+                dw0 = -one
             if k + 1 < GD:
                 i1 = k + 1
                 w1 = t
-                dw1 = gd
+                dw1 = one
     else:
         z = wp.clamp(z - one * type(guide)(0.5), -one, gd)
         f = wp.floor(z)
@@ -87,8 +88,8 @@ def depth_taps(guide: Any, GD: int, llt: int):
         i1 = wp.clamp(k + 1, 0, GD - 1)
         w0 = one - t
         w1 = t
-        dw0 = -gd
-        dw1 = gd
+        dw0 = -one
+        dw1 = one
     return i0, i1, w0, w1, dw0, dw1
 
 
@@ -172,11 +173,13 @@ def backward_pixels_kernel(grid: wp.array(dtype=Any, ndim=4), guide: wp.array(dt
                 lo, hi = depth_bins(grid, b, c, z0, z1, y0, y1, x0, x1, ty, tx)
                 if need_input != 0 and i < kin:
                     acc += (wz0 * lo + wz1 * hi) * go
-                gg += (dw0 * lo + dw1 * hi) * go * v
+                # The slope times the coefficient's gradient, in the reference's order
+                # (docs/semantics.md): no partial result larger than the reference's.
+                gg += (dw0 * lo + dw1 * hi) * (go * v)
             if need_input != 0 and i < kin:
                 grad_input[b, g * kin + i, y, x] = acc
     if need_guide != 0:
-        grad_guide[b, y, x] = gg
+        grad_guide[b, y, x] = gg * type(g_val)(GD)  # z's slope in the guide
 
 
 @wp.func

@@ -1,9 +1,16 @@
 """The CUDA kernels' logic on machines without a GPU (CI): the kernel file is compiled
 with g++ against a host simulation of the CUDA subset it uses (host_sim/cuda_host_sim.h:
 a std::thread per CUDA thread, barriers, garbage-filled shared memory) and its forward,
-per-pixel backward and grid gradient are compared with the float64 reference. This
-catches indexing, barrier and workspace mistakes that the nvcc compile check cannot;
-speed, warps and memory ordering are for the GPU suite on the device."""
+per-pixel backward and grid gradient are compared with the float64 reference, and on
+tests/test_nonfinite.py's cases (NaN and Inf in each input and the output gradient,
+hdrnet's clamp, grid values near the float32 limit; float64 and float32) with the
+reference and the CPU backend. This catches indexing, barrier, workspace and arithmetic
+mistakes that the nvcc compile check cannot. What it cannot see: races between threads
+(its threads run in no warp lockstep and its memory is coherent, so a missing fence or
+__syncwarp can pass here), the shared-memory and register limits of a real card (every
+block gets the simulation's 228 KB), the GPU's own contraction of products into fused
+multiply-adds (the simulation rounds each operation; the kernels pin the sums that must
+cancel with __fmul_rn/__fadd_rn), and timing: those are for the GPU suite on the device."""
 
 import os
 import re
@@ -15,8 +22,10 @@ import numpy as np
 import pytest
 import torch
 
+from bilateral_slice._backends import unavailable_reason
 from bilateral_slice.reference import bilateral_slice_apply_reference
 
+from . import test_nonfinite as nonfinite
 from .strategies import make_tensors
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,7 +57,7 @@ def harness(tmp_path_factory):
     (shim / "cuda_runtime.h").write_text('#include "cuda_host_sim.h"\n')
     (build / "kernels_host.cpp").write_text(_host_source(KERNELS.read_text()))
     exe = build / "harness"
-    cmd = [CXX, "-std=c++20", "-O1", "-pthread", "-w", f"-I{shim}", f"-I{SIM}", f"-I{build}",
+    cmd = [CXX, "-std=c++20", "-O1", "-ffp-contract=off", "-pthread", "-w", f"-I{shim}", f"-I{SIM}", f"-I{build}",
            f"-I{ROOT / 'csrc' / 'bilateral_slice'}", str(SIM / "harness.cpp"), "-o", str(exe)]
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode and "-std=c++20" in done.stderr:
@@ -91,21 +100,30 @@ ROW_MODES = {"per-pixel": {"HARNESS_ROW_BLEND": "0"}, "rows": {"HARNESS_ROW_BLEN
              "rows-no-prefetch": {"HARNESS_ROW_BLEND": "2", "HARNESS_GRID_PREFETCH": "0"}}
 
 
-def _run(harness, workdir, case, env_vars):
+def _simulate(harness, workdir, tensors, groups, has_offset, mode, env_vars):
+    """The kernels' four results (out, grad_grid, grad_guide, grad_input) on the host
+    simulation for float64 or float32 tensors (grid, guide, input, output gradient), as
+    numpy arrays of that dtype."""
     workdir.mkdir()
-    grid, guide, inp, gout = make_tensors(case, torch.float64)
+    grid, guide, inp, gout = tensors
     for label, t in (("grid", grid), ("guide", guide), ("input", inp), ("grad_out", gout)):
-        t.numpy().tofile(workdir / label)
-    K = case["kin"] + int(case["has_offset"])
-    args = [case["B"], grid.shape[1], case["GD"], case["GH"], case["GW"], case["H"], case["W"],
-            inp.shape[1], case["groups"], case["kin"], case["kout"], int(case["has_offset"]),
-            int(case["mode"] == "llt")]
-    assert grid.shape[1] == case["groups"] * case["kout"] * K
+        t.contiguous().numpy().tofile(workdir / label)
+    B, Cg, GD, GH, GW = grid.shape
+    H, W = guide.shape[-2:]
+    kin, kout = inp.shape[1] // groups, gout.shape[1] // groups
+    assert Cg == groups * kout * (kin + int(has_offset))
+    args = [B, Cg, GD, GH, GW, H, W, inp.shape[1], groups, kin, kout, int(has_offset), int(mode == "llt"),
+            {torch.float64: "f64", torch.float32: "f32"}[grid.dtype]]
     env = dict(os.environ, **env_vars)
     done = subprocess.run([str(harness), *map(str, args)], cwd=workdir, capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
-    return (grid, guide, inp, gout), {label: np.fromfile(workdir / label)
-                                      for label in ("out", "grad_grid", "grad_guide", "grad_input")}
+    dtype = grid.numpy().dtype
+    return {label: np.fromfile(workdir / label, dtype=dtype) for label in ("out", "grad_grid", "grad_guide", "grad_input")}
+
+
+def _run(harness, workdir, case, env_vars):
+    tensors = make_tensors(case, torch.float64)
+    return tensors, _simulate(harness, workdir, tensors, case["groups"], case["has_offset"], case["mode"], env_vars)
 
 
 @pytest.mark.parametrize("row_mode", list(ROW_MODES))
@@ -150,3 +168,60 @@ def test_row_blending_is_the_path_taken(harness, tmp_path, name):
         for label in ("out", "grad_input", "grad_guide"):
             assert not np.array_equal(plain[label], rows[label]), f"{mode}, {label}: the row-blending kernels did not run"
         np.testing.assert_array_equal(plain["grad_grid"], rows["grad_grid"])
+
+
+# Non-finite values (docs/semantics.md, "Non-finite values"), the cases of
+# tests/test_nonfinite.py on each of the kernels' pixel paths: hdrnet's group (3 inputs and
+# the offset) takes the row-blending kernels by default ("rows") and the fixed-shape
+# per-pixel kernels without them ("per-pixel"); without the offset (K = 3) the generic
+# kernels ("generic"); a deep grid (11 bins) the grid gradient's separate depth weights,
+# in two passes ("deep"). (path: has_offset, grid bins, launch options)
+NONFINITE_PATHS = {"rows": (True, 3, {}), "per-pixel": (True, 3, ROW_MODES["per-pixel"]),
+                   "generic": (False, 3, {}), "deep": (True, 11, {})}
+
+
+def _nonfinite_case(path, mode, change, dtype):
+    has_offset, GD, env_vars = NONFINITE_PATHS[path]
+    tensors, _ = nonfinite._case(mode, change, "cpu", dtype, shape=(2, 12, GD, 4, 5, 9, 11), has_offset=has_offset)
+    return tensors, has_offset, env_vars
+
+
+def _as_tensors(results, like):
+    return [torch.from_numpy(results[label]).view(t.shape) for label, t in zip(("out", "grad_grid", "grad_guide", "grad_input"), like)]
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
+@pytest.mark.parametrize("mode", ["hdrnet", "llt"])
+@pytest.mark.parametrize("change", list(nonfinite.CHANGES))
+@pytest.mark.parametrize("path", list(NONFINITE_PATHS))
+def test_non_finite_values_on_host_reach_the_elements_they_reach_on_the_cpu(harness, tmp_path, path, change, mode, dtype):
+    tensors, has_offset, env_vars = _nonfinite_case(path, mode, nonfinite.CHANGES[change], dtype)
+    got = _as_tensors(_simulate(harness, tmp_path / "run", tensors, 1, has_offset, mode, env_vars),
+                      nonfinite._run("reference", tensors, mode, has_offset))
+    want = nonfinite._run("reference", tensors, mode, has_offset)
+    nonfinite._same_non_finite(got, want, 1e-9 if dtype == torch.float64 else 1e-4)
+    if unavailable_reason("native", "cpu") is None:  # the same masks as the CPU backend's, directly
+        native = nonfinite._run("native", tensors, mode, has_offset)
+        for name, a, n in zip(("out", "grad_grid", "grad_guide", "grad_input"), got, native):
+            assert torch.equal(torch.isnan(a), torch.isnan(n)), f"{name}: NaN at other elements than on the CPU"
+            assert torch.equal(a[torch.isinf(a)], n[torch.isinf(n)]), f"{name}: other infinities than on the CPU"
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
+@pytest.mark.parametrize("path", list(NONFINITE_PATHS))
+def test_the_guide_gradient_on_host_is_exactly_zero_where_hdrnet_clamps_the_depth(harness, tmp_path, path, dtype):
+    (grid, guide, inp, gout), has_offset, env_vars = _nonfinite_case(path, "hdrnet", lambda *a: None, dtype)
+    guide = torch.where(torch.arange(guide.shape[-1]) < 5, -0.4, 1.3).to(dtype).expand_as(guide).contiguous()
+    got = _simulate(harness, tmp_path / "run", (grid, guide, inp, gout), 1, has_offset, "hdrnet", env_vars)
+    assert np.array_equal(got["grad_guide"], np.zeros_like(got["grad_guide"]))
+    assert np.isfinite(got["grad_grid"]).all() and np.abs(got["grad_grid"]).max() > 0
+
+
+@pytest.mark.parametrize("change, mode", nonfinite.BIG_CASES)
+@pytest.mark.parametrize("path", list(NONFINITE_PATHS))
+def test_grid_values_near_the_float32_limit_on_host_give_the_references_finite_result(harness, tmp_path, path, change, mode):
+    tensors, has_offset, env_vars = _nonfinite_case(path, mode, nonfinite.BIG_VALUES[change], torch.float32)
+    want32 = nonfinite._run("reference", tensors, mode, has_offset)
+    want64 = nonfinite._run("reference", [t.double() for t in tensors], mode, has_offset)
+    got = _as_tensors(_simulate(harness, tmp_path / "run", tensors, 1, has_offset, mode, env_vars), want32)
+    nonfinite.same_finite_results(got, want32, want64)

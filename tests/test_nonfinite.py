@@ -13,15 +13,15 @@ from .conftest import FUSED
 NAN, INF = float("nan"), float("inf")
 
 
-def _case(mode, change, device, dtype=torch.float64, shape=(2, 12, 3, 4, 5, 9, 11)):
+def _case(mode, change, device, dtype=torch.float64, shape=(2, 12, 3, 4, 5, 9, 11), has_offset=True):
     """(grid, guide, input, output gradient) with `change` applied, and the mode; one group
-    of 3 inputs and 3 outputs with the offset."""
+    of 3 inputs and 3 outputs with the offset (4 outputs without it)."""
     B, Cg, GD, GH, GW, H, W = shape
     g = torch.Generator().manual_seed(7)
     grid = torch.randn(B, Cg, GD, GH, GW, generator=g, dtype=torch.float64)
     guide = torch.rand(B, H, W, generator=g, dtype=torch.float64) * 1.4 - 0.2
     inp = torch.randn(B, 3, H, W, generator=g, dtype=torch.float64)
-    gout = torch.randn(B, Cg // 4, H, W, generator=g, dtype=torch.float64)
+    gout = torch.randn(B, Cg // (4 if has_offset else 3), H, W, generator=g, dtype=torch.float64)
     change(grid, guide, inp, gout)
     return [t.to(device, dtype) for t in (grid, guide, inp, gout)], mode
 
@@ -71,10 +71,10 @@ CHANGES = {"nan-guide": _nan_guide, "nan-grid": _nan_grid, "inf-grid": _inf_grid
            "clamped-guide": _clamped_guide}
 
 
-def _run(backend, tensors, mode):
+def _run(backend, tensors, mode, has_offset=True):
     grid, guide, inp, gout = tensors
     leaves = [t.clone().requires_grad_() for t in (grid, guide, inp)]
-    out = bilateral_slice_apply(*leaves, 1, True, mode, backend)
+    out = bilateral_slice_apply(*leaves, 1, has_offset, mode, backend)
     return [out] + list(torch.autograd.grad(out, leaves, gout))
 
 
@@ -123,6 +123,77 @@ def test_the_guide_gradient_is_exactly_zero_where_hdrnet_clamps_the_depth(backen
     guide = torch.where(torch.arange(guide.shape[-1], device=device) < 5, -0.4, 1.3).to(dtype).expand_as(guide)
     _, _, grad_guide, _ = _run(backend, (grid, guide.contiguous(), inp, gout), "hdrnet")
     assert torch.equal(grad_guide, torch.zeros_like(grad_guide))
+
+
+# Grid values near the float32 limit (issue 56): the reference's order of operations keeps
+# every partial result within the grid's magnitude (weights, all at most 1, multiplied
+# before differences; the depth position's slope GD once, at the end), so its float32
+# guide gradient is finite; so must every backend's be, and equal to it.
+BIG = 3e38
+
+
+def _big_channel(grid, guide, inp, gout):
+    grid[0, 3] = BIG  # constant in depth: its slope is exactly zero
+
+
+def _big_grid(grid, guide, inp, gout):
+    grid[1] = BIG
+
+
+def _big_cell(grid, guide, inp, gout):
+    grid[0, 3, 1, 1, 2] = BIG  # one bin: slopes of the grid's magnitude times GD
+
+
+def _big_clamped(grid, guide, inp, gout):
+    grid[:, :, 0] = -BIG  # the lowest bin, where hdrnet clamps the guide below 0
+    guide[:, :, :5] = -0.3
+
+
+BIG_VALUES = {"big-channel": _big_channel, "big-grid": _big_grid, "big-cell": _big_cell,
+              "big-clamped": _big_clamped}
+# (change, mode) pairs whose float32 guide gradients keep clear of the limit. In llt mode
+# a whole grid of 3e38, or a bin of -3e38, falls to zero at the bins' ends: slopes of
+# 3e38 whose terms' sums come within a factor of a few of the limit, where the order of a
+# sum (each backend's own, docs/semantics.md) decides whether it overflows.
+BIG_CASES = [(change, mode) for change in BIG_VALUES for mode in ("hdrnet", "llt")
+             if not (mode == "llt" and change in ("big-grid", "big-clamped"))]
+
+
+def same_finite_results(got, want32, want64):
+    """Wherever the float32 reference (want32) is finite, `got` is finite and equals the float64
+    reference (want64) as closely as the float32 reference does: the gradients. (The
+    output's few terms are summed in another order by the fused kernels, the offset first:
+    at outputs within a factor of about kin of the float32 limit either order may overflow
+    where the other does not.)"""
+    for name, a, w32, w64 in list(zip(("out", "grad_grid", "grad_guide", "grad_input"), got, want32, want64))[1:]:
+        finite = torch.isfinite(w32)
+        assert torch.isfinite(a.cpu()[finite]).all(), f"{name}: not finite where the reference is"
+        torch.testing.assert_close(w32[finite].double(), w64[finite], rtol=1e-4, atol=1e-4, msg=name)
+        torch.testing.assert_close(a.cpu()[finite].double(), w64[finite], rtol=1e-4, atol=1e-4, msg=name)
+
+
+@pytest.mark.parametrize("backend, device", FUSED)
+@pytest.mark.parametrize("change, mode", BIG_CASES)
+def test_grid_values_near_the_float32_limit_give_the_references_finite_result(backend, device, change, mode):
+    tensors, mode = _case(mode, BIG_VALUES[change], device, torch.float32)
+    want32 = _run("reference", [t.cpu() for t in tensors], mode)
+    want64 = _run("reference", [t.cpu().double() for t in tensors], mode)
+    same_finite_results(_run(backend, tensors, mode), want32, want64)
+
+
+def test_the_near_limit_cases_are_not_vacuous():
+    # The float32 reference's guide gradient is finite at most pixels (everywhere in the
+    # issue's case, a grid constant in depth), and there the huge values reach it (slopes of
+    # the grid's magnitude) or cancel exactly.
+    for mode in ("hdrnet", "llt"):
+        for change, fn in BIG_VALUES.items():
+            _, _, grad_guide, _ = _run("reference", *_case(mode, fn, "cpu", torch.float32))
+            finite = torch.isfinite(grad_guide)
+            assert finite.float().mean() > 0.3, (mode, change)
+            if mode == "hdrnet" and change in ("big-channel", "big-grid"):
+                assert finite.all()
+            if change == "big-cell":
+                assert grad_guide[finite].abs().max() > 1e37, (mode, change)
 
 
 def test_the_rule_is_not_vacuous():

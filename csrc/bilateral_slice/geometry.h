@@ -30,7 +30,10 @@ BS_HOST_DEVICE int64_t clamp_index(int64_t i, int64_t n) {
 }
 
 // Two linear-interpolation taps on one axis; weights w0 at i0, w1 at i1.
-// dw0/dw1 are the weights' derivatives with respect to the guide (depth axis only).
+// dw0/dw1 are the weights' slopes in the depth position z (depth axis only: -1 and 1, or
+// 0 for llt's taps outside the bins), not in the guide: the kernels multiply a pixel's
+// guide gradient by z's slope GD once, at its end, as the reference's autograd does, so
+// that no partial sum is GD times larger than the reference's (docs/semantics.md).
 template <typename A>
 struct Taps {
   int64_t i0, i1;
@@ -57,7 +60,7 @@ BS_HOST_DEVICE Taps<A> spatial_taps(int64_t x, int64_t size, int64_t cells) {
 
 // Depth axis from the guide value.
 //  hdrnet: z = guide*GD - 0.5, taps clamped (equal to grid_sample with border padding);
-//          where both taps clamp to one bin the two derivative terms cancel exactly.
+//          where both taps clamp to one bin the two slope terms cancel exactly.
 //  llt:    z = guide*GD, bins at 0..GD-1, a tap outside the grid contributes zero.
 // A NaN guide gives NaN weights, so NaN propagates instead of reading a bogus bin.
 template <typename A>
@@ -85,8 +88,8 @@ BS_HOST_DEVICE Taps<A> depth_taps(A guide, int64_t GD, bool llt) {
     r.i1 = in1 ? k + 1 : 0;
     r.w0 = in0 ? A(1) - t : A(0);
     r.w1 = in1 ? t : A(0);
-    r.dw0 = in0 ? -gd : A(0);
-    r.dw1 = in1 ? gd : A(0);
+    r.dw0 = in0 ? A(-1) : A(0);
+    r.dw1 = in1 ? A(1) : A(0);
     return r;
   }
   // hdrnet: clamping z into [-1, GD] changes neither taps nor weights' effect.
@@ -98,8 +101,8 @@ BS_HOST_DEVICE Taps<A> depth_taps(A guide, int64_t GD, bool llt) {
   r.i1 = clamp_index(k + 1, GD);
   r.w0 = A(1) - t;
   r.w1 = t;
-  r.dw0 = -gd;
-  r.dw1 = gd;
+  r.dw0 = A(-1);
+  r.dw1 = A(1);
   return r;
 }
 

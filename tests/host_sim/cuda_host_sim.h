@@ -84,6 +84,13 @@ inline __half __float2half(float f) { return {f}; }
 inline __nv_bfloat16 __float2bfloat16(float f) { return {f}; }
 template <typename T>
 T __ldg(const T* p) { return *p; }
+// Arithmetic rounded once per operation, as every product and sum of the simulation is
+// (the test builds it with -ffp-contract=off: no fused multiply-adds).
+inline float __fmul_rn(float a, float b) { return a * b; }
+inline float __fadd_rn(float a, float b) { return a + b; }
+inline double __dmul_rn(double a, double b) { return a * b; }
+inline double __dadd_rn(double a, double b) { return a + b; }
+using std::isfinite;
 inline int64_t min(int64_t a, int64_t b) { return a < b ? a : b; }
 inline int min(int a, int b) { return a < b ? a : b; }
 

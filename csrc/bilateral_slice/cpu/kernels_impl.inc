@@ -36,31 +36,31 @@ inline T madd(T a, T b, T c) {
   return std::fma(a, b, c);
 }
 
-// out[c] = sum_k w[k] * p[k][c], k < 4, over n channels (blend4x2: also the guide
-// derivative dout from the weights' slopes dw).
+// out[c] = sum_k w[k] * p[k][c], k < 4, over n channels (blend4x2: also the slope dout in
+// the depth position from the weights' slopes dw).
 template <typename T>
 void blend4(const T* const* p, const T* w, int64_t n, T* __restrict__ out) {
   const T *p0 = p[0], *p1 = p[1], *p2 = p[2], *p3 = p[3];
   const T w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];
   for (int64_t c = 0; c < n; ++c) out[c] = madd(w3, p3[c], madd(w2, p2[c], madd(w1, p1[c], w0 * p0[c])));
 }
-// The derivative in the guide of the four taps p = {(z0, x0), (z0, x1), (z1, x0), (z1, x1)}.
-// Where both depth taps read one bin (hdrnet's clamp; same_bin) each spatial tap's two
-// depth terms come first, as separate products, so that they cancel exactly and the
-// derivative is an exact zero, as docs/semantics.md says (a fused d2 * e + round(d0 * a)
-// would keep the rounding of d0 * a; summed in tap order they left a residue). Elsewhere
-// the cheaper fused chain: its terms are the same, so are its infinities and NaNs.
+// The slope in the depth position of the four taps p = {(z0, x0), (z0, x1), (z1, x0), (z1, x1)}:
+// each spatial tap's two depth terms first, as separate products (the weights multiplied
+// before the difference, as the reference's interpolated values are). Where both depth
+// bins hold one value (hdrnet's clamp onto one bin, or a grid constant in depth) the pair
+// then cancels exactly, as on the reference (docs/semantics.md); a fused d2 * e +
+// round(d0 * a) would keep the rounding of d0 * a, of the order of the values' last digit.
 template <typename T>
-inline T depth_slope(bool same_bin, T d0, T a, T d1, T b, T d2, T e, T d3, T f) {
-  return same_bin ? (d0 * a + d2 * e) + (d1 * b + d3 * f) : madd(d3, f, madd(d2, e, madd(d1, b, d0 * a)));
+inline T depth_slope(T d0, T a, T d1, T b, T d2, T e, T d3, T f) {
+  return (d0 * a + d2 * e) + (d1 * b + d3 * f);
 }
-template <bool SAME_BIN, typename T>
+template <typename T>
 void dblend4(const T* const* p, const T* dw, int64_t n, T* __restrict__ dout) {
   const T *p0 = p[0], *p1 = p[1], *p2 = p[2], *p3 = p[3];
   const T d0 = dw[0], d1 = dw[1], d2 = dw[2], d3 = dw[3];
-  for (int64_t c = 0; c < n; ++c) dout[c] = depth_slope(SAME_BIN, d0, p0[c], d1, p1[c], d2, p2[c], d3, p3[c]);
+  for (int64_t c = 0; c < n; ++c) dout[c] = depth_slope(d0, p0[c], d1, p1[c], d2, p2[c], d3, p3[c]);
 }
-template <bool SAME_BIN, typename T>
+template <typename T>
 void blend4x2(const T* const* p, const T* w, const T* dw, int64_t n, T* __restrict__ out, T* __restrict__ dout) {
   const T *p0 = p[0], *p1 = p[1], *p2 = p[2], *p3 = p[3];
   const T w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];
@@ -68,7 +68,7 @@ void blend4x2(const T* const* p, const T* w, const T* dw, int64_t n, T* __restri
   for (int64_t c = 0; c < n; ++c) {
     const T a = p0[c], b = p1[c], e = p2[c], f = p3[c];
     out[c] = madd(w3, f, madd(w2, e, madd(w1, b, w0 * a)));
-    dout[c] = depth_slope(SAME_BIN, d0, a, d1, b, d2, e, d3, f);
+    dout[c] = depth_slope(d0, a, d1, b, d2, e, d3, f);
   }
 }
 // out[c] = wa * a[c] + wb * b[c].
@@ -238,8 +238,9 @@ T* scratch(std::vector<T>& v, int64_t n) {
 }
 
 // Sliced coefficients of a segment of n pixels starting at tx[0] on row ty, as tiles
-// coef[c*kTile + j] and, for the guide gradient, their derivatives dcoef (either may be
-// null). grid_cl_b is this image's channel-last grid, guide the segment's guide values.
+// coef[c*kTile + j] and, for the guide gradient, their slopes dcoef in the depth position
+// (either may be null). grid_cl_b is this image's channel-last grid, guide the segment's
+// guide values.
 template <typename T>
 void slice_segment(const SliceShape& s, const T* grid_cl_b, const Taps<T>& ty, const Taps<T>* tx,
                    const T* guide, int64_t n, T* coef, T* dcoef) {
@@ -262,19 +263,12 @@ void slice_segment(const SliceShape& s, const T* grid_cl_b, const Taps<T>& ty, c
                      rows + (tz.i1 * ncell + t.i0 - xa) * Cg, rows + (tz.i1 * ncell + t.i1 - xa) * Cg};
     const T w[4] = {tz.w0 * t.w0, tz.w0 * t.w1, tz.w1 * t.w0, tz.w1 * t.w1};
     const T dw[4] = {tz.dw0 * t.w0, tz.dw0 * t.w1, tz.dw1 * t.w0, tz.dw1 * t.w1};
-    // (same_bin a compile-time choice inside the channel loops; direct calls, inlined)
-    if (coef && dcoef) {
-      if (tz.i0 == tz.i1)
-        blend4x2<true>(p, w, dw, Cg, pix + j * Cg, dpix + j * Cg);
-      else
-        blend4x2<false>(p, w, dw, Cg, pix + j * Cg, dpix + j * Cg);
-    } else if (coef) {
+    if (coef && dcoef)
+      blend4x2(p, w, dw, Cg, pix + j * Cg, dpix + j * Cg);
+    else if (coef)
       blend4(p, w, Cg, pix + j * Cg);
-    } else if (tz.i0 == tz.i1) {
-      dblend4<true>(p, dw, Cg, dpix + j * Cg);
-    } else {
-      dblend4<false>(p, dw, Cg, dpix + j * Cg);
-    }
+    else
+      dblend4(p, dw, Cg, dpix + j * Cg);
   }
   for (int64_t j = n; j < kTile; ++j)  // padding pixels of a short last segment
     for (int64_t c = 0; c < Cg; ++c) pix[j * Cg + c] = dpix[j * Cg + c] = T(0);
@@ -313,7 +307,7 @@ void forward_kernel(const SliceShape& s, const T* grid_cl, const T* guide, const
 }
 
 // Gradients of input and guide: per pixel, from that pixel's coefficients and their
-// derivatives with respect to the guide.
+// slopes in the depth position.
 template <typename T>
 void backward_pixels_kernel(const SliceShape& s, const T* grid_cl, const T* guide,
                             const T* input, const T* grad_out, T* grad_input,
@@ -328,7 +322,7 @@ void backward_pixels_kernel(const SliceShape& s, const T* grid_cl, const T* guid
     T* gout = in + kTile * s.Cin;
     T* gin = gout + kTile * s.Cout;
     T* gguide = gin + kTile * s.Cin;
-    T* d = gguide + kTile;  // one output channel's guide derivative (a local array was scalarised)
+    T* d = gguide + kTile;  // a coefficient's gradient (a local array was scalarised)
     const int64_t p0 = y * s.W + x0;
     load_rows(input + b * s.Cin * HW, s.Cin, HW, p0, n, in);
     load_rows(grad_out + b * s.Cout * HW, s.Cout, HW, p0, n, gout);
@@ -346,37 +340,24 @@ void backward_pixels_kernel(const SliceShape& s, const T* grid_cl, const T* guid
       store_rows(gin, s.Cin, HW, p0, n, grad_input + b * s.Cin * HW);
     }
     if (grad_guide) {
-      // The semantics' sum has one term per coefficient, (its derivative x its output
-      // gradient) x its input (docs/semantics.md, non-finite values). Where the segment's
-      // output gradients are all finite, summing each output channel's inputs first and
-      // then weighting by its gradient puts infinities and NaNs where that sum does (a
-      // finite non-zero factor keeps every term's sign; a zero one makes 0 * Inf = NaN
-      // either way) in fewer operations; an infinite output gradient must meet each
-      // term's sign, so such a segment takes the terms one by one.
+      // The semantics' sum has one term per coefficient, its slope times its gradient
+      // (output gradient x input), in the reference's order, then z's slope GD once
+      // (docs/semantics.md): infinities and NaNs meet in the same sums, and no partial
+      // result is larger than the reference's, so none overflows where its does not.
       std::fill(gguide, gguide + kTile, T(0));
-      bool finite_gout = true;
-      for (int64_t c = 0; c < s.Cout * kTile; ++c) finite_gout &= std::isfinite(gout[c]);
       const T* da = dcoef;
       const T* go = gout;
       for (int64_t g = 0; g < s.groups; ++g) {
         const T* v = in + g * s.kin * kTile;
         for (int64_t k = 0; k < s.kout; ++k, da += s.K * kTile, go += kTile) {
-          if (finite_gout) {
-            if (s.has_offset)
-              row_set(d, da + s.kin * kTile);
-            else
-              row_zero(d);
-            for (int64_t i = 0; i < s.kin; ++i) row_fma(d, da + i * kTile, v + i * kTile);
-            row_fma(gguide, d, go);
-            continue;
-          }
           for (int64_t i = 0; i < s.kin; ++i) {
-            row_mul(d, da + i * kTile, go);
-            row_fma(gguide, d, v + i * kTile);
+            row_mul(d, go, v + i * kTile);
+            row_fma(gguide, da + i * kTile, d);
           }
           if (s.has_offset) row_fma(gguide, da + s.kin * kTile, go);
         }
       }
+      for (int64_t j = 0; j < kTile; ++j) gguide[j] *= T(s.GD);
       std::copy(gguide, gguide + n, grad_guide + b * HW + p0);
     }
   });

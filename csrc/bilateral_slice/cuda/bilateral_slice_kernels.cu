@@ -80,6 +80,19 @@ __device__ __forceinline__ __nv_bfloat16 from_acc<__nv_bfloat16, float>(float v)
   return __float2bfloat16(v);
 }
 
+// One spatial tap's two depth terms of a coefficient's slope in the depth position,
+// dw0 * v0 + dw1 * v1, each product and the sum rounded on its own (__fmul_rn, __fadd_rn:
+// nvcc may not contract them into a fused multiply-add). Where hdrnet clamps both depth
+// taps onto one bin (v0 == v1, dw1 == -dw0) the pair is then an exact zero, as on the CPU
+// and the reference (docs/semantics.md, "Non-finite values"); a fused dw1 * v1 + round(dw0
+// * v0) would keep a rounding residue.
+__device__ __forceinline__ float depth_pair(float dw0, float v0, float dw1, float v1) {
+  return __fadd_rn(__fmul_rn(dw0, v0), __fmul_rn(dw1, v1));
+}
+__device__ __forceinline__ double depth_pair(double dw0, double v0, double dw1, double v1) {
+  return __dadd_rn(__dmul_rn(dw0, v0), __dmul_rn(dw1, v1));
+}
+
 // VEC consecutive channels of one tap, as accumulators; from shared memory when
 // STAGED, else through the read-only cache.
 template <int VEC, bool STAGED, typename T, typename A>
@@ -137,7 +150,7 @@ struct Window {
 };
 
 // The eight taps of one pixel: element offsets (of type I) into the window, weights,
-// and the weights' derivatives with respect to the guide.
+// and the weights' slopes in the depth position (tap k + 4 is tap k's upper depth bin).
 template <typename A, typename I>
 struct PixelTaps {
   I off[8];
@@ -395,19 +408,21 @@ __global__ void __launch_bounds__(kThreads)
         const A gout = to_acc<A>(go[co * HW]);
         A a = A(0), da = A(0);
 #pragma unroll
-        for (int tap = 0; tap < 8; ++tap) {
-          A val;
-          load_channels<1, STAGED>(grid_b + t.off[tap] + c, &val);
-          a += t.w[tap] * val;
-          da += t.dw[tap] * val;
+        for (int tap = 0; tap < 4; ++tap) {  // a spatial tap's two depth bins at a time
+          A lower, upper;
+          load_channels<1, STAGED>(grid_b + t.off[tap] + c, &lower);
+          load_channels<1, STAGED>(grid_b + t.off[tap + 4] + c, &upper);
+          a += t.w[tap] * lower;
+          a += t.w[tap + 4] * upper;
+          da += depth_pair(t.dw[tap], lower, t.dw[tap + 4], upper);
         }
         acc += a * gout;
-        gguide += da * gout * v;
+        gguide += da * (gout * v);  // the slope times the coefficient's gradient
       }
       if (gin && is_input) gin[(g * s.kin + i) * HW] = from_acc<T>(acc);
     }
   }
-  if (grad_guide) grad_guide[b * HW + p] = from_acc<T>(gguide);
+  if (grad_guide) grad_guide[b * HW + p] = from_acc<T>(gguide * A(s.GD));  // z's slope in the guide
 }
 
 // backward_pixels for a compile-time group shape (KIN inputs, OFFSET): each output
@@ -448,19 +463,21 @@ __global__ void __launch_bounds__(kThreads)
 #pragma unroll
       for (int k = 0; k < K; ++k) a[k] = da[k] = A(0);
 #pragma unroll
-      for (int tap = 0; tap < 8; ++tap) {
-        A val[K];
-        load_run<K, STAGED>(grid_b + t.off[tap] + co * K, val);
+      for (int tap = 0; tap < 4; ++tap) {  // a spatial tap's two depth bins at a time
+        A lower[K], upper[K];
+        load_run<K, STAGED>(grid_b + t.off[tap] + co * K, lower);
+        load_run<K, STAGED>(grid_b + t.off[tap + 4] + co * K, upper);
 #pragma unroll
         for (int k = 0; k < K; ++k) {
-          a[k] += t.w[tap] * val[k];
-          da[k] += t.dw[tap] * val[k];
+          a[k] += t.w[tap] * lower[k];
+          a[k] += t.w[tap + 4] * upper[k];
+          da[k] += depth_pair(t.dw[tap], lower[k], t.dw[tap + 4], upper[k]);
         }
       }
 #pragma unroll
       for (int i = 0; i < KIN; ++i) {
         gsum[i] += a[i] * gout;
-        gguide += da[i] * gout * v[i];
+        gguide += da[i] * (gout * v[i]);  // the slope times the coefficient's gradient
       }
       if (OFFSET) gguide += da[K - 1] * gout;
     }
@@ -469,7 +486,7 @@ __global__ void __launch_bounds__(kThreads)
       for (int i = 0; i < KIN; ++i) gin[(g * KIN + i) * HW] = from_acc<T>(gsum[i]);
     }
   }
-  if (grad_guide) grad_guide[b * HW + p] = from_acc<T>(gguide);
+  if (grad_guide) grad_guide[b * HW + p] = from_acc<T>(gguide * A(s.GD));  // z's slope in the guide
 }
 
 // Row blending, for the compile-time group shapes where a block's cells are wide (few
@@ -667,19 +684,32 @@ __device__ __forceinline__ void for_each_output(const SliceShape& s, const RowWa
 }
 
 // The pixel's sliced coefficients of one output channel (a) and, with DERIVATIVE, their
-// derivatives with respect to the guide (da), from the chunk's buffer.
+// slopes in the depth position (da), from the chunk's buffer. The forward's sum runs in
+// tap order; with DERIVATIVE a cell column's two depth bins come together (depth_pair).
 template <int K, bool DERIVATIVE, typename A>
 __device__ __forceinline__ void slice_row_taps(const RowTaps<A>& taps, const A* coefficients, A (&a)[K], A (&da)[K]) {
 #pragma unroll
   for (int k = 0; k < K; ++k) a[k] = da[k] = A(0);
+  if constexpr (DERIVATIVE) {
 #pragma unroll
-  for (int tap = 0; tap < 4; ++tap) {
-    A val[K];
-    load_run<K, true>(coefficients + taps.off[tap], val);
+    for (int tap = 0; tap < 2; ++tap) {  // tap + 2: the same cell column's upper depth bin
+      A lower[K], upper[K];
+      load_run<K, true>(coefficients + taps.off[tap], lower);
+      load_run<K, true>(coefficients + taps.off[tap + 2], upper);
 #pragma unroll
-    for (int k = 0; k < K; ++k) {
-      a[k] += taps.w[tap] * val[k];
-      if (DERIVATIVE) da[k] += taps.dw[tap] * val[k];
+      for (int k = 0; k < K; ++k) {
+        a[k] += taps.w[tap] * lower[k];
+        a[k] += taps.w[tap + 2] * upper[k];
+        da[k] += depth_pair(taps.dw[tap], lower[k], taps.dw[tap + 2], upper[k]);
+      }
+    }
+  } else {
+#pragma unroll
+    for (int tap = 0; tap < 4; ++tap) {
+      A val[K];
+      load_run<K, true>(coefficients + taps.off[tap], val);
+#pragma unroll
+      for (int k = 0; k < K; ++k) a[k] += taps.w[tap] * val[k];
     }
   }
 }
@@ -763,7 +793,7 @@ __global__ void __launch_bounds__(kThreads)
 #pragma unroll
     for (int i = 0; i < KIN; ++i) {
       gsum[i] += a[i] * gout;
-      gguide += da[i] * gout * v[i];
+      gguide += da[i] * (gout * v[i]);  // the slope times the coefficient's gradient
     }
     if (OFFSET) gguide += da[K - 1] * gout;
     if (++o == kout) {
@@ -776,7 +806,7 @@ __global__ void __launch_bounds__(kThreads)
       }
     }
   });
-  if (grad_guide && px.valid) grad_guide[px.b * HW + px.p] = from_acc<T>(gguide);
+  if (grad_guide && px.valid) grad_guide[px.b * HW + px.p] = from_acc<T>(gguide * A(s.GD));  // z's slope in the guide
 }
 
 // A pixel's ZC depth weights in shared memory, padded to whole 16-byte loads.
@@ -1316,14 +1346,49 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS)
           } else {
             sum_row(std::false_type{});
           }
-          A wy[2];
-          load_channels<2, true>(st.w + SW * k0 + y_weights_at(ZC), wy);
+          // The row's sums are finite where its pixels' values and weights are: then the
+          // merged weights of taps clamped onto one cell, and the zero weights of cells that
+          // a pixel does not tap, change nothing but rounding. Where a sum is not finite,
+          // the row's pixels add their eight taps one by one instead, each tap only to the
+          // cell it indexes, also with weight zero (0 * Inf and 0 * NaN are NaN there and
+          // nowhere else, as on the reference: docs/semantics.md, "Non-finite values").
+          bool finite = true;
 #pragma unroll
-          for (int sy = 0; sy < 2; ++sy)
+          for (int sx = 0; sx < 2; ++sx)
 #pragma unroll
-            for (int sx = 0; sx < 2; ++sx)
+            for (int j = 0; j < ZC; ++j) finite &= isfinite(xz[sx][j]);
+          if (finite) {
+            A wy[2];
+            load_channels<2, true>(st.w + SW * k0 + y_weights_at(ZC), wy);
 #pragma unroll
-              for (int j = 0; j < ZC; ++j) sums[sy][sx][j] += wy[sy] * xz[sx][j];
+            for (int sy = 0; sy < 2; ++sy)
+#pragma unroll
+              for (int sx = 0; sx < 2; ++sx)
+#pragma unroll
+                for (int j = 0; j < ZC; ++j) sums[sy][sx][j] += wy[sy] * xz[sx][j];
+          } else {
+            for (int k = k0 + part; k < k0 + len; k += l.parts) {
+              const A d = gorow[k] * inrow[k];
+              int64_t y, x;
+              div_mod(st.pix[k], s.W, y, x);
+              const Taps<A> ty = spatial_taps<A>(y, s.H, s.GH), tx = spatial_taps<A>(x, s.W, s.GW);
+              const Taps<A> tz = depth_taps<A>(to_acc<A>(guide_b[st.pix[k]]), s.GD, s.llt);
+#pragma unroll 1
+              for (int tap = 0; tap < 8; ++tap) {  // bit 0: x's upper tap, bit 1: y's, bit 2: depth's
+                const bool ux = tap & 1, uy = tap & 2, uz = tap & 4;
+                const A term = ((d * (uz ? tz.w1 : tz.w0)) * (uy ? ty.w1 : ty.w0)) * (ux ? tx.w1 : tx.w0);
+                const int64_t sy = (uy ? ty.i1 : ty.i0) - gy, sx = (ux ? tx.i1 : tx.i0) - gx;
+                const int64_t j = (uz ? tz.i1 : tz.i0) - z_begin;
+#pragma unroll
+                for (int cy = 0; cy < 2; ++cy)
+#pragma unroll
+                  for (int cx = 0; cx < 2; ++cx)
+#pragma unroll
+                    for (int cz = 0; cz < ZC; ++cz)
+                      if (sy == cy && sx == cx && j == cz) sums[cy][cx][cz] += term;
+              }
+            }
+          }
         }
         ++summed;
         __syncthreads();  // the round's buffer free for the round after next
