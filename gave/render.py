@@ -8,6 +8,7 @@ synchronisation on CUDA, one graph under torch.compile): every candidate fragmen
 and those that cover no pixel, or are not among their pixel's k nearest, are summed
 into a dump pixel past the images, which is dropped."""
 
+import functools
 import math
 
 import torch
@@ -17,6 +18,12 @@ from .geometry import project
 RADIUS = 2.0
 POINTS_PER_PIXEL = 16
 MAX_ALPHA = 0.99
+
+
+@functools.lru_cache(maxsize=None)
+def _offset_tensors(radius, device):
+    """_offsets on a GPU, made once: a copy to it waits for it, so a step makes none."""
+    return tuple(torch.tensor(o, device=device) for o in _offsets(radius))
 
 
 def _offsets(radius):
@@ -55,7 +62,10 @@ def render_points(points, values, K, H, W, radius=RADIUS, k=POINTS_PER_PIXEL):
     # fragments by pixel alone leaves each pixel's fragments nearest first, ties in order.
     by_depth = torch.argsort(z.detach().reshape(B * N), stable=True)
     uv = uv.reshape(B * N, 2).index_select(0, by_depth)
-    dx, dy = (torch.tensor(o, device=points.device) for o in _offsets(float(radius)))
+    # On a GPU the offsets are copied there once (a copy waits for the device); elsewhere made
+    # each call (a cached real tensor would meet fake ones under FakeTensorMode).
+    dx, dy = (_offset_tensors(float(radius), points.device) if points.is_cuda else
+              (torch.tensor(o, device=points.device) for o in _offsets(float(radius))))
     base = torch.floor(uv.detach()).long()  # (B*N, 2)
     px = base[:, 0, None] + dx  # (B*N, F) candidate pixels
     py = base[:, 1, None] + dy

@@ -208,10 +208,12 @@ def test_the_renderer_on_cuda_syncs_nothing_and_equals_the_cpu():
     points, values, K_, grads = _render_inputs(2, 2000, 48, 40, 3, torch.float32, False, 0)
     want = _forward_backward(render_points, points, values, K_, 48, 40, grads)
     cuda = [t.cuda() for t in (points, values, K_)]
+    cuda_grads = [g.cuda() for g in grads]  # (a copy from pageable memory waits: before the check)
+    _forward_backward(render_points, *cuda, 48, 40, cuda_grads)  # the first call copies the offsets once
     torch.cuda.synchronize()
     torch.cuda.set_sync_debug_mode("error")
     try:
-        got = _forward_backward(render_points, *cuda, 48, 40, [g.cuda() for g in grads])
+        got = _forward_backward(render_points, *cuda, 48, 40, cuda_grads)
     finally:
         torch.cuda.set_sync_debug_mode(0)
     assert torch.equal(got[1].cpu(), want[1])
