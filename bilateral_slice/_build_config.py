@@ -17,13 +17,17 @@ CPU_SOURCES = [
     os.path.join(CSRC, "cpu", "kernels_baseline.cpp"),
     os.path.join("csrc", "bilagrid", "cpu", "bilagrid_cpu.cpp"),
 ]
-# The torch-facing launcher (needs torch's CUDA headers) and the torch-free kernels.
-CUDA_SOURCES = [
-    os.path.join(CSRC, "cuda", "bilateral_slice_cuda.cpp"),
-    os.path.join(CSRC, "cuda", "bilateral_slice_kernels.cu"),
-]
 # Torch-free kernel files: CI compiles these alone with nvcc to catch build errors.
-CUDA_KERNEL_SOURCES = [os.path.join(CSRC, "cuda", "bilateral_slice_kernels.cu")]
+CUDA_KERNEL_SOURCES = [
+    os.path.join(CSRC, "cuda", "bilateral_slice_kernels.cu"),
+    os.path.join("csrc", "bilagrid", "cuda", "bilagrid_kernels.cu"),
+]
+# The torch-facing launchers (need torch's CUDA headers): CI checks their syntax with g++.
+CUDA_LAUNCHER_SOURCES = [
+    os.path.join(CSRC, "cuda", "bilateral_slice_cuda.cpp"),
+    os.path.join("csrc", "bilagrid", "cuda", "bilagrid_cuda.cpp"),
+]
+CUDA_SOURCES = CUDA_LAUNCHER_SOURCES + CUDA_KERNEL_SOURCES
 
 # CPU: portable by default. The kernels are compiled for AVX-512, AVX2+FMA and baseline
 # x86-64, one file each (cpu/kernels_<isa>.cpp, a #pragma GCC target region), and chosen at
@@ -94,5 +98,8 @@ if __name__ == "__main__":  # used by .ci/compile_cuda_kernels.sh
         print(" ".join(nvcc_flags(CHECK_CUDA_ARCHS)))
     elif what == "--cuda-kernel-sources":
         print(" ".join(CUDA_KERNEL_SOURCES))
+    elif what == "--cuda-launcher-sources":
+        print(" ".join(CUDA_LAUNCHER_SOURCES))
     else:
-        sys.exit("usage: _build_config.py --nvcc-flags | --nvcc-check-flags | --cuda-kernel-sources")
+        sys.exit("usage: _build_config.py --nvcc-flags | --nvcc-check-flags | --cuda-kernel-sources | "
+                 "--cuda-launcher-sources")
