@@ -7,6 +7,7 @@
   train     gave.train's step on real pairs: samples/s, peak memory, stage by stage
   identity  digests of the op's outputs and gradients, to compare two builds bit for bit
   bilagrid  bilateral_slice.bilagrid (3DGS bilateral grids) against lib_bilagrid's formula and fused-bilagrid
+  system    this machine as the tables name it, and which CUDA paths a card has measured (printed only)
 
 Each prints Markdown and writes it, with the raw numbers as JSON, under
 bench/results/<machine>/ (the card or the CPU).
@@ -172,6 +173,8 @@ def _parser():
     bgp.add_argument("--warmup", type=whole_number(0), default=2)
     bgp.add_argument("--repeat", type=whole_number(1), default=5)
     bgp.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
+    sy = sub.add_parser("system", help="this machine, and which CUDA paths a card has measured")
+    sy.add_argument("--device", type=_device, default="cpu")
     idn = sub.add_parser("identity", help="digests of the native op's outputs and gradients (bit identity of builds)")
     idn.add_argument("--device", type=_device, default="cpu")
     idn.add_argument("--out", default=None, metavar="JSON", help="where this build's digests go")
@@ -480,6 +483,10 @@ def main():
         run_identity(args)
     elif args.command == "bilagrid":
         run_bilagrid(args)
+    elif args.command == "system":
+        from . import system
+
+        print(system.report(args.device))
 
 
 if __name__ == "__main__":

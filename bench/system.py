@@ -1,4 +1,5 @@
-"""What a benchmark ran on: the card or CPU and the library versions."""
+"""What a benchmark ran on: the card or CPU and the library versions; and which CUDA paths a
+card has measured (bilateral_slice/_measured.py), which `python -m bench system` prints."""
 
 import os
 import platform
@@ -103,3 +104,15 @@ def write_text(out, info, table):
     with open(path + ".tmp", "w", encoding="utf-8") as f:
         f.write("\n".join(text) + "\n")
     os.replace(path + ".tmp", path)
+
+
+def report(device):
+    """`python -m bench system`: this machine as a benchmark names it, and the CUDA paths'
+    table the dispatchers read (bilateral_slice/_measured.py)."""
+    from bilateral_slice import _measured
+
+    info = describe(device)
+    lines = [f"{k}: {v}" for k, v in info.items()]
+    lines += ["", "CUDA paths (backend='auto' takes a native one once a card has measured it; "
+              "bilateral_slice/_measured.py):", "", _measured.markdown_table()]
+    return "\n".join(lines)

@@ -5,7 +5,7 @@ import os
 
 import torch
 
-from . import _extension
+from . import _extension, _measured
 
 BACKENDS = ("native", "warp", "reference")
 AUTO_ORDER = ("native", "warp", "reference")
@@ -14,6 +14,7 @@ ENV_BACKEND = "BILATERAL_SLICE_BACKEND"
 NATIVE_CPU_DTYPES = (torch.float32, torch.float64)
 NATIVE_CUDA_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
 WARP_DTYPES = (torch.float32, torch.float64)
+BILAGRID_CUDA_DTYPES = (torch.float32, torch.float64)  # bilagrid_slice's native CUDA kernels
 
 
 # Probed once at import: the probes must not run inside torch.compile's tracing.
@@ -62,19 +63,19 @@ def available_backends(device="cpu", dtype=None):
 
 
 def bilagrid_unavailable_reason(backend, device, dtype=None):
-    """unavailable_reason for bilagrid_slice, whose native kernels are CPU-only for now."""
+    """unavailable_reason for bilagrid_slice, whose native kernels take fewer dtypes."""
     device = torch.device(device)
-    if backend == "native" and device.type == "cuda":
-        return ("bilagrid_slice has no native CUDA kernels yet (they land once measured on a card; "
-                "docs/bilagrid.md); backend='warp' or 'reference' run on CUDA tensors")
+    if backend == "native" and device.type == "cuda" and dtype is not None and dtype not in BILAGRID_CUDA_DTYPES:
+        return f"the native CUDA kernel supports {[str(d) for d in BILAGRID_CUDA_DTYPES]}, not {dtype}"
     if backend == "native" and dtype is not None and dtype not in NATIVE_CPU_DTYPES:
         return f"the native CPU kernel supports {[str(d) for d in NATIVE_CPU_DTYPES]}, not {dtype}"
     return unavailable_reason(backend, device, dtype)
 
 
-def resolve_backend(backend, device, dtype=None, unavailable=unavailable_reason):
+def resolve_backend(backend, device, dtype=None, unavailable=unavailable_reason, op="bilateral_slice_apply"):
     """The concrete backend to use; raises BackendUnavailableError with the reason.
-    `unavailable` is the op's unavailable_reason (bilagrid_unavailable_reason for bilagrid_slice)."""
+    `unavailable` is the op's unavailable_reason (bilagrid_unavailable_reason for bilagrid_slice).
+    "auto" passes over a path a card has not measured yet (_measured.py), warning once."""
     if backend == "auto":
         forced = os.environ.get(ENV_BACKEND)
         if forced and forced not in ("auto",) + BACKENDS:
@@ -84,9 +85,16 @@ def resolve_backend(backend, device, dtype=None, unavailable=unavailable_reason)
         if forced and forced != "auto":
             backend = forced
         else:
+            passed_over = None
             for candidate in AUTO_ORDER:
-                if unavailable(candidate, device, dtype) is None:
+                if unavailable(candidate, device, dtype) is not None:
+                    continue
+                unmeasured = _measured.unmeasured_reason(op, candidate, torch.device(device).type)
+                if unmeasured is None:
+                    if passed_over:
+                        _measured.warn_once(passed_over, candidate)
                     return candidate
+                passed_over = passed_over or unmeasured
     reason = unavailable(backend, device, dtype)
     if reason is not None:
         raise BackendUnavailableError(

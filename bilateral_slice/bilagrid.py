@@ -54,7 +54,8 @@ def bilagrid_slice(grids, rgb, grid_index, xy=None, height=0, width=0, backend="
     (P = height * width). Returns (B, P, 3). backend: "auto", "native", "warp", "reference"."""
     xy_t = rgb.new_empty(0) if xy is None else xy
     ops.check_canonical(grids, rgb, xy_t, grid_index, height, width)
-    name = resolve_backend(backend, rgb.device, rgb.dtype, unavailable=bilagrid_unavailable_reason)
+    name = resolve_backend(backend, rgb.device, rgb.dtype, unavailable=bilagrid_unavailable_reason,
+                           op="bilagrid_slice")
     if name == "reference":
         return bilagrid_slice_reference(grids, rgb, xy, grid_index, height, width)
     op = ops.native_forward if name == "native" else ops.warp_forward

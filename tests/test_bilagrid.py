@@ -325,8 +325,8 @@ def test_errors_name_the_argument():
         bg.slice(grids, None, torch.rand(3, 2, 2, 3), torch.tensor([0, 1]))
     with pytest.raises(ValueError, match="BilateralGrid: grid_W must be a positive int"):
         bg.BilateralGrid(2, grid_W=0)
-    with pytest.raises(BackendUnavailableError, match="no native CUDA kernels yet"):
-        resolve_backend("native", "cuda", torch.float32, unavailable=bilagrid_unavailable_reason)
+    with pytest.raises(BackendUnavailableError, match="native CUDA kernel supports"):
+        resolve_backend("native", "cuda", torch.float16, unavailable=bilagrid_unavailable_reason)
 
 
 @pytest.mark.skipif(bilagrid_unavailable_reason("native", "cpu") is not None, reason="no native CPU kernels")
