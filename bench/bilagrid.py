@@ -1,9 +1,13 @@
 """python -m bench bilagrid: the bilateral grids of 3D Gaussian splatting (bilateral_slice.bilagrid)
 in fused-bilagrid's configurations, side by side with lib_bilagrid's formula (F.grid_sample with
 align_corners=True and border padding, then the 3x4 affine: nerfstudio's and gsplat's code) and,
-on CUDA where installed, fused-bilagrid. Medians after warm-up; peak memory of one
-forward+backward above its inputs (on the CPU in a child process, bench/memprobe.py). Images over
-5 MP: one warm-up and three calls; Warp (one CPU thread) is not timed there on the CPU."""
+on CUDA where installed, fused-bilagrid (importable as fused_bilagrid: bench/gpu.sh builds it on
+the card from a carried source). Medians after warm-up; peak memory of one forward+backward above
+its inputs (torch.cuda.max_memory_allocated on a card; on the CPU the peak RSS in a child process,
+bench/memprobe.py); whether three forward+backward passes give the same gradient bits. Images
+over 5 MP: one warm-up and three calls; Warp (one CPU thread) is not timed there on the CPU.
+fused-bilagrid's "centres" rows take its own xy=None, its linspace coordinates (wi / (w - 1)):
+the same work as the centres, not the same numbers."""
 
 import functools
 from dataclasses import asdict, dataclass
@@ -98,6 +102,21 @@ def _timed_calls(call, grids, rgb, xy, gout, centres):
     return leaves, forward, both, backward_setup
 
 
+def same_gradient_bits(leaves, both, passes=3):
+    """Whether `passes` forward+backward passes give the grids' and rgb's gradients the same bits."""
+    first = None
+    for _ in range(passes):
+        for t in leaves:
+            t.grad = None
+        both()
+        grads = [t.grad.clone() for t in leaves]
+        if first is None:
+            first = grads
+        elif not all(torch.equal(a, b) for a, b in zip(first, grads)):
+            return False
+    return True
+
+
 def measure(row, label, device, warmup, repeat):
     grids, rgb, xy, gout = make_inputs(row, device)
     call = peers(device)[label]
@@ -105,7 +124,8 @@ def measure(row, label, device, warmup, repeat):
     leaves, forward, both, backward_setup = _timed_calls(call, grids, rgb, xy, gout, centres)
     result = {"forward_ms": median_ms(forward, device, warmup, repeat),
               "backward_ms": median_ms(lambda out: out.backward(gout), device, warmup, repeat, setup=backward_setup),
-              "fwd_bwd_ms": median_ms(both, device, warmup, repeat)}
+              "fwd_bwd_ms": median_ms(both, device, warmup, repeat),
+              "same_gradient_bits": same_gradient_bits(leaves, both)}
     return result
 
 
@@ -196,13 +216,18 @@ def run(device, quick=False, warmup=2, repeat=5, progress=print):
     return out
 
 
+def _same(r):
+    return {True: "yes", False: "no"}.get(r.get("same_gradient_bits"), "-")  # "-": a table from before the check
+
+
 def _mib(v):
     return f"{v / 2**20:.1f}"
 
 
 def markdown(result):
-    lines = ["| grid | image | xy | peer | forward ms | backward ms | fwd+bwd ms | vs formula | peak MiB | vs formula |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| grid | image | xy | peer | forward ms | backward ms | fwd+bwd ms | vs formula | peak MiB | vs formula "
+             "| same gradient bits (3 passes) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     base = {(r["grid"], r["image"], r["xy"]): r for r in result["rows"] if r["peer"] == FORMULA}
     for r in result["rows"]:
         b = base[(r["grid"], r["image"], r["xy"])]
@@ -211,7 +236,7 @@ def markdown(result):
         xy = "None (centres)" if r["xy"] == "centres" else "explicit"
         lines.append(f"| {r['grid']} | {r['image']} | {xy} | {r['peer']} | {r['forward_ms']:.2f} | "
                      f"{r['backward_ms']:.2f} | {r['fwd_bwd_ms']:.2f} | {speed:.2f}x | {_mib(r['peak_bytes'])} | "
-                     f"{mem:.2f} |")
+                     f"{mem:.2f} | {_same(r)} |")
     lines += ["", "Total variation loss of N grids 16x16x8, forward+backward:", "",
               "| N | peer | fwd+bwd ms | peak MiB |", "|---|---|---|---|"]
     for r in result["tv"]:

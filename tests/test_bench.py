@@ -250,3 +250,28 @@ def test_gpu_prepare_gathers_the_carry_and_the_dry_run_lists_every_step(tmp_path
     wrong = subprocess.run(["bash", "bench/gpu.sh", "--dry-run", "--carry", str(carry), "--steps", "build,nope"],
                            cwd=root, capture_output=True, text=True, timeout=60)
     assert wrong.returncode == 2 and "unknown step nope" in wrong.stderr
+
+
+def test_bilagrid_benchmark_rows_with_the_gradient_bits_column(monkeypatch):
+    """bench bilagrid's measurement and table on a tiny image, every peer that runs here: times,
+    peaks and the same-gradient-bits check come from real calls (the fused kernels' are
+    deterministic; on a card the table shows the others')."""
+    from dataclasses import asdict
+
+    from bench import bilagrid
+
+    monkeypatch.setitem(bilagrid.IMAGES, "12x8", (8, 12))
+    device = torch.device("cpu")
+    result = {"rows": [], "tv": []}
+    for xy in ("centres", "explicit"):
+        row = bilagrid.Row("8x8x4", "12x8", xy)
+        for label in bilagrid.peers(device):
+            r = dict(asdict(row), peer=label, **bilagrid.measure(row, label, device, 0, 1))
+            r["peak_bytes"] = bilagrid.peak_of(row, label, device)
+            result["rows"].append(r)
+    ours = [r for r in result["rows"] if r["peer"].startswith("bilateral_slice")]
+    assert ours and all(r["same_gradient_bits"] is True for r in ours)
+    assert all(r["fwd_bwd_ms"] > 0 for r in result["rows"])
+    table = bilagrid.markdown(result)
+    assert "| same gradient bits (3 passes) |" in table
+    assert sum(line.endswith("| yes |") for line in table.splitlines()) >= len(ours)
