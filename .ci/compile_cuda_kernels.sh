@@ -24,7 +24,8 @@ done
 # The torch-facing launchers: g++ -fsyntax-only against this torch's headers (a CPU wheel
 # carries c10/cuda but not the CMake-generated macros header: an empty one stands in) and
 # the toolkit's, as the CUDA build compiles them.
-cuda_include="$(dirname "$(dirname "$(command -v nvcc)")")/include"
+# nvcc names its own include directory (nvcc may be a wrapper script outside the toolkit)
+cuda_include=$(nvcc -dryrun -c -x cu /dev/null -o /dev/null 2>&1 | sed -n 's/^#\$ INCLUDES="-I\([^"]*\)".*/\1/p' | head -1)
 torch_includes=$(python -c "from torch.utils import cpp_extension as c; print(' '.join('-I' + p for p in c.include_paths()))")
 python_include=$(python -c "import sysconfig; print(sysconfig.get_paths()['include'])")
 mkdir -p "$out/shim/c10/cuda/impl"
