@@ -72,7 +72,8 @@ def _run(backend, case, inputs):
     return out.detach(), grads[0], grads[1], grads[2] if xy is not None else None
 
 
-@pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-9), (torch.float32, 2e-5)])
+# float32: the grid gradient's sums of hundreds of terms a cell (relative to the largest)
+@pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-9), (torch.float32, 1e-4)])
 @pytest.mark.parametrize("name", list(CASES))
 def test_cuda_native_bilagrid_matches_reference(name, dtype, tol):
     case = CASES[name]
