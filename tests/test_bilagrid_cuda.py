@@ -13,8 +13,8 @@ import torch
 
 from bilateral_slice import bilagrid as bg
 from bilateral_slice._backends import bilagrid_unavailable_reason, resolve_backend
-from bilateral_slice._bilagrid_reference import bilagrid_slice_reference
 
+from .bilagrid_helpers import inputs as make_inputs, run
 from .conftest import NO_CUDA, REQUIRED
 
 
@@ -40,46 +40,16 @@ CASES = {
 
 
 def _inputs(case, dtype, seed=0, device="cuda"):
-    g = torch.Generator().manual_seed(seed)
-    N, L, GH, GW, B, H, W = (case[k] for k in ("N", "L", "GH", "GW", "B", "H", "W"))
-    identity = bg.BilateralGrid(N, GW, GH, L).grids.detach().to(dtype)
-    grids = identity + 0.3 * torch.randn(identity.shape, generator=g, dtype=dtype)
-    rgb = torch.rand(B, H * W, 3, generator=g, dtype=dtype) * 1.2 - 0.1
-    xy = None
-    if case["xy"] != "none":
-        xy = torch.rand(B, H * W, 2, generator=g, dtype=dtype)
-        if case["xy"] == "outside":
-            xy = xy * 1.8 - 0.4
-    gout = torch.randn(B, H * W, 3, generator=g, dtype=dtype)
-    index = torch.tensor(case["index"])
-    move = (lambda t: None if t is None else t.to(device))
-    return move(grids), move(rgb), move(xy), move(index), move(gout)
+    return make_inputs(case, dtype, seed, device)
 
 
-def _run(backend, case, inputs):
-    """(out, grad_grids, grad_rgb, grad_xy or None) through bilagrid_slice."""
-    grids, rgb, xy, index, gout = inputs
-    leaves = [grids.clone().requires_grad_(), rgb.clone().requires_grad_()]
-    if xy is not None:
-        leaves.append(xy.clone().requires_grad_())
-    size = (0, 0) if xy is not None else (case["H"], case["W"])
-    if backend == "reference":
-        out = bilagrid_slice_reference(leaves[0], leaves[1], leaves[2] if xy is not None else None, index, *size)
-    else:
-        out = bg.bilagrid_slice(leaves[0], leaves[1], index, leaves[2] if xy is not None else None, *size,
-                                backend=backend)
-    grads = torch.autograd.grad(out, leaves, gout)
-    return out.detach(), grads[0], grads[1], grads[2] if xy is not None else None
-
-
-# float32: the grid gradient's sums of hundreds of terms a cell (relative to the largest)
 @pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-9), (torch.float32, 1e-4)])
 @pytest.mark.parametrize("name", list(CASES))
 def test_cuda_native_bilagrid_matches_reference(name, dtype, tol):
     case = CASES[name]
     inputs = _inputs(case, dtype)
-    got = _run("native", case, inputs)
-    want = _run("reference", case, tuple(None if t is None else t.double() if t.is_floating_point() else t
+    got = run("native", case, inputs)
+    want = run("reference", case, tuple(None if t is None else t.double() if t.is_floating_point() else t
                                          for t in inputs))
     for label, a, b in zip(("out", "grad_grids", "grad_rgb", "grad_xy"), got, want):
         if b is None:
@@ -96,8 +66,8 @@ def test_cuda_native_bilagrid_pixels_have_the_cpu_kernels_bits(name, dtype):
     # intrinsics (no fused multiply-adds): the output and the rgb and xy gradients are the
     # native CPU kernels' bits; the grid gradient adds its runs in another split.
     case = CASES[name]
-    got = _run("native", case, _inputs(case, dtype))
-    cpu = _run("native", case, _inputs(case, dtype, device="cpu"))
+    got = run("native", case, _inputs(case, dtype))
+    cpu = run("native", case, _inputs(case, dtype, device="cpu"))
     for label, a, b in zip(("out", "grad_grids", "grad_rgb", "grad_xy"), got, cpu):
         if b is None:
             continue
@@ -109,12 +79,12 @@ def test_cuda_native_bilagrid_pixels_have_the_cpu_kernels_bits(name, dtype):
 
 
 @pytest.mark.parametrize("name", ["explicit-several-runs", "lib-bilagrid-16x16x8"])
-def test_cuda_native_bilagrid_same_bits_run_after_run(name):
+def test_cuda_native_bilagrid_same_bits_run_afterrun(name):
     case = CASES[name]
     inputs = _inputs(case, torch.float32)
-    first = _run("native", case, inputs)
+    first = run("native", case, inputs)
     for _ in range(3):
-        again = _run("native", case, inputs)
+        again = run("native", case, inputs)
         for a, b in zip(first, again):
             assert (a is None and b is None) or torch.equal(a, b)
 
@@ -140,8 +110,8 @@ def test_cuda_native_bilagrid_nonfinite_values_as_the_reference(where, value):
     g = torch.Generator().manual_seed(10)
     target = {"grids": grids, "rgb": rgb, "xy": xy, "gout": gout}[where].view(-1)
     target[torch.randint(0, target.numel(), (5,), generator=g)] = value
-    got = _run("native", case, tuple(t.cuda() for t in (grids, rgb, xy, index, gout)))
-    want = _run("reference", case, (grids, rgb, xy, index, gout))
+    got = run("native", case, tuple(t.cuda() for t in (grids, rgb, xy, index, gout)))
+    want = run("reference", case, (grids, rgb, xy, index, gout))
     for label, a, b in zip(("out", "grad_grids", "grad_rgb", "grad_xy"), got, want):
         a = a.cpu()
         assert torch.equal(torch.isnan(a), torch.isnan(b)), label

@@ -25,9 +25,9 @@ import numpy as np
 import pytest
 import torch
 
-from bilateral_slice import bilagrid as bg
 from bilateral_slice._backends import bilagrid_unavailable_reason
-from bilateral_slice._bilagrid_reference import bilagrid_slice_reference
+
+from .bilagrid_helpers import inputs as make_inputs, run
 
 ROOT = Path(__file__).resolve().parents[1]
 KERNELS = ROOT / "csrc" / "bilagrid" / "cuda" / "bilagrid_kernels.cu"
@@ -69,21 +69,7 @@ def harness(tmp_path_factory):
 
 
 def _inputs(case, dtype):
-    """grids (N, 12, L, GH, GW) near the identity, rgb (B, P, 3) in [0, 1] (with `outside`
-    a little beyond), xy (B, P, 2) or None, grid_index (B,), grad_out (B, P, 3)."""
-    g = torch.Generator().manual_seed(case["seed"])
-    N, L, GH, GW, B, H, W = (case[k] for k in ("N", "L", "GH", "GW", "B", "H", "W"))
-    identity = bg.BilateralGrid(N, GW, GH, L).grids.detach().to(dtype)
-    grids = identity + 0.3 * torch.randn(identity.shape, generator=g, dtype=dtype)
-    rgb = torch.rand(B, H * W, 3, generator=g, dtype=dtype) * 1.2 - 0.1
-    xy = None
-    if case["xy"] != "none":
-        xy = torch.rand(B, H * W, 2, generator=g, dtype=dtype)
-        if case["xy"] == "outside":
-            xy = xy * 1.8 - 0.4
-    index = torch.tensor(case["index"], dtype=torch.long)
-    gout = torch.randn(B, H * W, 3, generator=g, dtype=dtype)
-    return grids, rgb, xy, index, gout
+    return make_inputs(case, dtype, case["seed"])
 
 
 def _run(harness, workdir, case, inputs, shared_limit):
@@ -117,17 +103,6 @@ def _run(harness, workdir, case, inputs, shared_limit):
                                                                                           plan.items()}
 
 
-def _native_cpu(case, inputs):
-    grids, rgb, xy, index, gout = inputs
-    leaves = [t.clone().requires_grad_() for t in (grids, rgb)] + ([xy.clone().requires_grad_()] if xy is not None
-                                                                   else [])
-    size = (0, 0) if xy is not None else (case["H"], case["W"])
-    out = bg.bilagrid_slice(leaves[0], leaves[1], index, leaves[2] if xy is not None else None, *size,
-                            backend="native")
-    grads = torch.autograd.grad(out, leaves, gout)
-    return (out.detach(), grads[0], grads[1], grads[2] if xy is not None else None)
-
-
 # index: each image's grid; "runs": the grid gradient's plan the case is for (one run, or
 # several: more than 4096 pixels of one grid); 16x16x8 float64 partials (196 KB) fit an
 # H100's opt-in limit but not an sm_86's.
@@ -156,24 +131,13 @@ def test_bilagrid_cuda_kernels_on_host_match_reference(harness, tmp_path, name, 
     inputs = _inputs(case, torch.float64)
     got, plan = _run(harness, tmp_path / "run", case, inputs, LIMITS[where])
     _check_plan(case, plan, LIMITS[where])
-    want = _reference_of(case, inputs)
+    want = run("reference", case, inputs)
     for label, a, b in zip(("out", "grad_grids", "grad_rgb", "grad_xy"), got, want):
         if b is None:
             assert a is None
             continue
         assert not torch.isnan(a).any(), f"{label}: elements left unwritten"
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9, msg=label)
-
-
-def _reference_of(case, inputs):
-    grids, rgb, xy, index, gout = inputs
-    leaves = [grids.clone().requires_grad_(), rgb.clone().requires_grad_()]
-    if xy is not None:
-        leaves.append(xy.clone().requires_grad_())
-    out = bilagrid_slice_reference(leaves[0], leaves[1], leaves[2] if xy is not None else None, index,
-                                   case["H"], case["W"])
-    grads = torch.autograd.grad(out, leaves, gout)
-    return out.detach(), grads[0], grads[1], grads[2] if xy is not None else None
 
 
 def test_bilagrid_cuda_on_host_partial_in_shared_memory_by_the_cards_limit(harness, tmp_path):
@@ -198,7 +162,7 @@ def test_bilagrid_cuda_on_host_pixels_have_the_cpu_kernels_bits(harness, tmp_pat
     case = CASES[name]
     inputs = _inputs(case, dtype)
     got, _ = _run(harness, tmp_path / "run", case, inputs, H100_OPTIN)
-    cpu = _native_cpu(case, inputs)
+    cpu = run("native", case, inputs)
     for label, a, b in zip(("out", "grad_grids", "grad_rgb", "grad_xy"), got, cpu):
         if b is None:
             continue
@@ -222,8 +186,8 @@ def test_bilagrid_cuda_on_host_non_finite_values_as_the_reference(harness, tmp_p
     target[torch.randint(0, target.numel(), (5,), generator=g)] = value
     inputs = (grids, rgb, xy, index, gout)
     got, _ = _run(harness, tmp_path / "run", case, inputs, LIMITS[limit])
-    want = _reference_of(case, inputs)
-    cpu = _native_cpu(case, inputs) if bilagrid_unavailable_reason("native", "cpu") is None else want
+    want = run("reference", case, inputs)
+    cpu = run("native", case, inputs) if bilagrid_unavailable_reason("native", "cpu") is None else want
     for label, a, b, c in zip(("out", "grad_grids", "grad_rgb", "grad_xy"), got, want, cpu):
         for other in (b, c):
             assert torch.equal(torch.isnan(a), torch.isnan(other)), label
