@@ -6,7 +6,8 @@
 // Every sum and product goes through add/sub/mul: on the device they are the correctly
 // rounded intrinsics (nvcc would otherwise contract a * b + c into one fused multiply-add),
 // on the host plain operators (the CPU build has -ffp-contract=off). So a pixel's output and
-// its rgb and xy gradients have the same bits on both backends.
+// its rgb and xy gradients have the same bits on both backends (tests/test_bilagrid_cuda.py
+// checks it on a card; the host simulation sees the order, not the device's rounding).
 #pragma once
 
 #include <cmath>
