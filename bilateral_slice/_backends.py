@@ -12,6 +12,7 @@ AUTO_ORDER = ("native", "warp", "reference")
 ENV_BACKEND = "BILATERAL_SLICE_BACKEND"
 
 NATIVE_CPU_DTYPES = (torch.float32, torch.float64)
+BILAGRID_NATIVE_CPU_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
 NATIVE_CUDA_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
 WARP_DTYPES = (torch.float32, torch.float64)
 BILAGRID_CUDA_DTYPES = (torch.float32, torch.float64)  # bilagrid_slice's native CUDA kernels
@@ -65,11 +66,13 @@ def available_backends(device="cpu", dtype=None):
 def bilagrid_unavailable_reason(backend, device, dtype=None):
     """unavailable_reason for bilagrid_slice, whose native kernels take fewer dtypes."""
     device = torch.device(device)
-    if backend == "native" and device.type == "cuda" and dtype is not None and dtype not in BILAGRID_CUDA_DTYPES:
-        return f"the native CUDA kernel supports {[str(d) for d in BILAGRID_CUDA_DTYPES]}, not {dtype}"
-    if backend == "native" and dtype is not None and dtype not in NATIVE_CPU_DTYPES:
-        return f"the native CPU kernel supports {[str(d) for d in NATIVE_CPU_DTYPES]}, not {dtype}"
-    return unavailable_reason(backend, device, dtype)
+    if backend == "native" and dtype is not None:
+        supported = BILAGRID_CUDA_DTYPES if device.type == "cuda" else BILAGRID_NATIVE_CPU_DTYPES
+        if dtype not in supported:
+            kernel = "CUDA" if device.type == "cuda" else "CPU"
+            return f"the native {kernel} kernel supports {[str(d) for d in supported]}, not {dtype}"
+    # bilagrid's own native kernels take other dtypes than bilateral_slice's: checked above
+    return unavailable_reason(backend, device, None if backend == "native" else dtype)
 
 
 def resolve_backend(backend, device, dtype=None, unavailable=unavailable_reason, op="bilateral_slice_apply"):

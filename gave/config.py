@@ -59,6 +59,12 @@ def _check_intrinsics(text):
     return None
 
 
+# Bounds beyond which no run fits in memory: the pairs' tensors grow with size squared
+# (a 4096x4096 pair is 0.5 GiB before the encoder's activations, many times that), GAVE's
+# grid layers with n_grid (the paper uses 2 to 4; 64 bins make its geometric layers 20x
+# the released model's). Within them a run that still does not fit is named by
+# gave.train's out-of-memory error, which says what to lower.
+MAX_SIZE, MAX_N_GRID = 4096, 64
 DATASETS = ("synthetic", "scannet", "3dmatch", "tum")
 # The split names of the datasets that have splits; the recorded sequences (3dmatch, tum)
 # have none (--frames takes a part of each) and accept any of these.
@@ -87,8 +93,8 @@ class DataConfig:
     split: str = _option("train", "synthetic: train | test; scannet: train | valid | test | all", choices=ALL_SPLITS)
     frames: str = _option("0:1", "fraction range of each sequence's frames, e.g. 0:0.7", check=check_frames)
     spacing: int = _option(20, "frames between the two views of a pair", low=1)
-    size: int = _option(128, "square image size, a multiple of 8", low=16, check=lambda v: None if v % 8 == 0
-                        else f"must be a multiple of 8, got {v}")
+    size: int = _option(128, "square image size, a multiple of 8", low=16, high=MAX_SIZE,
+                        check=lambda v: None if v % 8 == 0 else f"must be a multiple of 8, got {v}")
     scenes: int = _option(64, "synthetic: scenes", low=1)
     pairs_per_scene: int = _option(8, "synthetic: pairs a scene", low=1)
     intrinsics: Optional[str] = _option(None, "fx,fy,cx,cy of a TUM sequence whose folder name names no camera",
@@ -101,7 +107,7 @@ class TrainConfig:
     # model
     model: str = _option("gave", "gave | urr-rgb | urr-rgbd (UR&R's RGB and RGB-D encoders)", choices=MODELS)
     fusion: str = _option("llt", "GAVE's fusion strategy", choices=FUSIONS)
-    n_grid: int = _option(3, "GAVE: depth bins of the bilateral grids", low=1)
+    n_grid: int = _option(3, "GAVE: depth bins of the bilateral grids", low=1, high=MAX_N_GRID)
     n_group: int = _option(16, "GAVE: channel groups of the LLT layers (divides 64)", low=1,
                            check=lambda v: None if 64 % v == 0 else f"must divide 64, got {v}")
     scales: int = _option(2, "GAVE: scales of LLT fusion", low=1, high=3)
@@ -141,6 +147,8 @@ def check_value(f, value):
     kind = type(default) if default is not None and default is not dataclasses.MISSING else str
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
+    if kind is str and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return f"must be text, got the number {value!r} (quote it in a file: \"...\")"
     if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
         return f"must be {kind.__name__}, got {value!r}"
     if kind is float and not math.isfinite(value):
@@ -156,6 +164,9 @@ def check_value(f, value):
 
 def _option_fields(cls):
     return [f for f in fields(cls) if f.name != "data"]
+
+
+DATA_FIELDS = {f.name for f in fields(DataConfig)}
 
 
 class ConfigError(UserError, ValueError):
@@ -190,6 +201,9 @@ def merge(config, values, source):
     return out
 
 
+_YAML_INT, _YAML_FLOAT = "tag:yaml.org,2002:int", "tag:yaml.org,2002:float"
+
+
 def _yaml_without_duplicates(stream, path):
     """yaml.safe_load, except that a key given twice in one mapping is an error naming it
     (YAML would keep the last silently; TOML refuses it itself)."""
@@ -197,6 +211,17 @@ def _yaml_without_duplicates(stream, path):
 
     class Loader(yaml.SafeLoader):
         pass
+
+    # Numbers as YAML 1.2 (and the README) write them: 1e-4 is a float (YAML 1.1 wants
+    # 1.0e-4 and reads 1e-4 as text), 0:0.7 and 1:30 are text, not base-60 numbers.
+    Loader.yaml_implicit_resolvers = {
+        first: [(tag, rx) for tag, rx in resolvers if tag not in (_YAML_INT, _YAML_FLOAT)]
+        for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+    Loader.add_implicit_resolver(_YAML_INT, re.compile(r"^[-+]?[0-9]+$"), list("-+0123456789"))
+    Loader.add_implicit_resolver(_YAML_FLOAT, re.compile(
+        r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$"),
+        list("-+0123456789."))
+    Loader.add_constructor(_YAML_INT, lambda loader, node: int(loader.construct_scalar(node), 10))
 
     def mapping(loader, node, deep=False):
         seen = {}
@@ -237,14 +262,45 @@ def read_file(path):
     return data
 
 
+# The options only some models or datasets use: one of them set (to other than its
+# default) for a model or dataset that does not use it is refused, not recorded unused.
+USED_BY = {"fusion": ("model", ("gave",)), "n_grid": ("model", ("gave",)), "n_group": ("model", ("gave",)),
+           "scales": ("model", ("gave",)), "backend": ("model", ("gave",)),
+           "scenes": ("dataset", ("synthetic",)), "pairs_per_scene": ("dataset", ("synthetic",)),
+           "root": ("dataset", ("scannet", "3dmatch", "tum")), "frames": ("dataset", ("scannet", "3dmatch", "tum")),
+           "spacing": ("dataset", ("scannet", "3dmatch", "tum")),
+           "skip_invalid": ("dataset", ("scannet", "3dmatch", "tum")), "intrinsics": ("dataset", ("tum",))}
+
+
 def check_data(data, source="command line"):
     """The checks across data options, once every source is merged: the split must be one
-    of the dataset's."""
+    of the dataset's, and a recorded dataset needs its root folder."""
     splits = dataset_splits(data.dataset)
     if data.split not in splits:
         raise ConfigError(f"{source}: option 'split' must be one of {list(splits)} for the {data.dataset} dataset, "
                           f"got {data.split!r}")
+    if data.dataset != "synthetic" and not data.root:
+        raise ConfigError(f"{source}: option 'root' must be given for the {data.dataset} dataset: --root FOLDER "
+                          f"(the folder that holds its frames)")
     return data
+
+
+def check_used(config, given, defaults, source="command line"):
+    """Refuses an option of `given` ({name: value}) that config's model or dataset does
+    not use (USED_BY), unless it is the default's (`defaults`: a config of config's type)
+    anyway; config: a TrainConfig or a DataConfig."""
+    data = config.data if isinstance(config, TrainConfig) else config
+    default_data = defaults.data if isinstance(defaults, TrainConfig) else defaults
+    for name, value in given.items():
+        name = name.replace("-", "_")
+        if name not in USED_BY:
+            continue
+        owner, users = USED_BY[name]
+        chosen = config.model if owner == "model" else data.dataset
+        default = getattr(default_data if name in DATA_FIELDS else defaults, name)
+        if chosen not in users and value != default:
+            raise ConfigError(f"{source}: option {name!r} ({value!r}) is not used by the {owner} {chosen!r} (only "
+                              f"by {', '.join(users)}): leave it out")
 
 
 def _flag_type(f):
@@ -267,22 +323,31 @@ def _flag_type(f):
 
 
 def device_flag(text):
-    """An argparse type for --device: auto, cpu, cuda or cuda:N."""
+    """An argparse type for --device: auto, cpu, cuda or cuda:N, CUDA only where torch
+    sees it (a usage error, exit status 2, like every option's)."""
     problem = check_device(text)
     if problem:
         raise argparse.ArgumentTypeError(problem)
+    from .checkpoint import pick_device  # imported here: gave.checkpoint imports this module
+
+    try:
+        pick_device(text)
+    except ConfigError as e:  # argparse names the flag itself
+        raise argparse.ArgumentTypeError(str(e).removeprefix(f"--device {text}: ")) from None
     return text
 
 
-def whole_number(low):
-    """An argparse type: a whole number >= low (an argparse error naming the flag otherwise)."""
+def whole_number(low, high=None):
+    """An argparse type: a whole number >= low (and <= high where given; an argparse error
+    naming the flag otherwise)."""
     def parse(text):
         try:
             value = int(text)
         except ValueError:
             value = None
-        if value is None or value < low:
-            raise argparse.ArgumentTypeError(f"expected a whole number >= {low}, got {text!r}")
+        if value is None or value < low or (high is not None and value > high):
+            within = f">= {low}" if high is None else f"from {low} to {high}"
+            raise argparse.ArgumentTypeError(f"expected a whole number {within}, got {text!r}")
         return value
     return parse
 
@@ -329,7 +394,12 @@ def config_from(given):
     if given["source"]:
         config = merge(config, given["file"], given["source"])
     config = merge(config, given["flags"], "command line")
-    check_data(config.data)
+    if not config.resume:  # a resumed run takes the checkpoint's config, checked when it was trained
+        check_data(config.data)
+        file = dict(given["file"])
+        file.update(file.pop("data", None) or {})
+        check_used(config, file, TrainConfig(), given["source"])
+        check_used(config, given["flags"], TrainConfig())
     return config
 
 
@@ -347,7 +417,10 @@ def from_args(args, parser=None):
 def data_from_args(args, defaults, parser=None):
     """The DataConfig of a command line made with add_options(parser, DataConfig, defaults)."""
     try:
-        return check_data(merge(defaults, given_options(args, DataConfig), "command line"))
+        given = given_options(args, DataConfig)
+        data = check_data(merge(defaults, given, "command line"))
+        check_used(data, given, defaults)
+        return data
     except ConfigError as e:
         if parser is None:
             raise

@@ -21,9 +21,14 @@ inline Shape check_args(const at::Tensor& grids, const at::Tensor& rgb, const at
                     "bilagrid_slice: grids must be (N, 12, L, H, W), got ", grids.sizes());
   TORCH_CHECK_VALUE(rgb.dim() == 3 && rgb.size(2) == 3, "bilagrid_slice: rgb must be (B, P, 3), got ",
                     rgb.sizes());
-  TORCH_CHECK_TYPE(grids.scalar_type() == at::kFloat || grids.scalar_type() == at::kDouble,
-                   "bilagrid_slice: the native ", kernel, " kernel supports float32 and float64, got ",
-                   grids.scalar_type(), " (backend='reference' takes others)");
+  // The CPU kernel loads and stores the half types (float32 arithmetic); the CUDA kernel
+  // takes float32 and float64 only for now.
+  const auto dtype = grids.scalar_type();
+  const bool half = dtype == at::kHalf || dtype == at::kBFloat16;
+  const bool supported = dtype == at::kFloat || dtype == at::kDouble || (half && device == c10::DeviceType::CPU);
+  TORCH_CHECK_TYPE(supported, "bilagrid_slice: the native ", kernel, " kernel supports ",
+                   device == c10::DeviceType::CUDA ? "float32 and float64" : "float32, float64, float16 and bfloat16",
+                   ", got ", dtype, " (backend='reference' takes others)");
   TORCH_CHECK_TYPE(rgb.scalar_type() == grids.scalar_type(), "bilagrid_slice: rgb is ", rgb.scalar_type(),
                    " but grids are ", grids.scalar_type(), "; they must share one dtype");
   const auto on = [&](const at::Tensor& t) { return t.device() == grids.device(); };
@@ -71,9 +76,14 @@ inline std::tuple<at::Tensor, at::Tensor> used_grids(const at::Tensor& grid_inde
 }
 
 // The used grids channel-last, (slots, L, GH, GW, 12) contiguous: each cell's twelve
-// coefficients side by side, as the kernels read them.
+// coefficients side by side, as the kernels read them, in the arithmetic's type `dtype`
+// (the grids' own, or float32 for the CPU kernel's half types).
+inline at::Tensor channel_last(const at::Tensor& grids, const at::Tensor& used, at::ScalarType dtype) {
+  return grids.index_select(0, used).permute({0, 2, 3, 4, 1}).to(dtype).contiguous();
+}
+
 inline at::Tensor channel_last(const at::Tensor& grids, const at::Tensor& used) {
-  return grids.index_select(0, used).permute({0, 2, 3, 4, 1}).contiguous();
+  return channel_last(grids, used, grids.scalar_type());
 }
 
 }  // namespace bilagrid
