@@ -3,10 +3,15 @@ reference on the pixel centres and explicit xy, one and several grids, grid grad
 one and of several runs (lib_bilagrid's 16x16x8 grids in shared memory); the native CPU
 kernels' bits for the output and the rgb and xy gradients (the same per-pixel arithmetic,
 csrc/bilagrid/geometry.h); the same bits run after run; float64 gradcheck; non-finite
-values as on the reference. Skipped where no GPU is visible (CI); the host simulation of
-the same kernels is tests/test_bilagrid_cuda_on_host.py."""
+values as on the reference; grid_index out of range a device-side assert (no host sync).
+Skipped where no GPU is visible (CI); the host simulation of the same kernels is
+tests/test_bilagrid_cuda_on_host.py."""
 
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -60,18 +65,21 @@ def test_cuda_native_bilagrid_matches_reference(name, dtype, tol):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("name", ["explicit-several-grids", "centres-several-runs", "lib-bilagrid-16x16x8"])
+@pytest.mark.parametrize("name", ["centres-one-grid", "explicit-several-grids", "centres-several-runs",
+                                  "lib-bilagrid-16x16x8"])
 def test_cuda_native_bilagrid_pixels_have_the_cpu_kernels_bits(name, dtype):
     # One header computes a pixel on both backends, with the device's correctly rounded
     # intrinsics (no fused multiply-adds): the output and the rgb and xy gradients are the
-    # native CPU kernels' bits; the grid gradient adds its runs in another split.
+    # native CPU kernels' bits; so is the grid gradient where each grid has one image of one
+    # run (at most 4096 pixels) on both, else it adds its runs in another split.
     case = CASES[name]
     got = run("native", case, _inputs(case, dtype))
     cpu = run("native", case, _inputs(case, dtype, device="cpu"))
+    same_runs = name == "centres-one-grid"
     for label, a, b in zip(("out", "grad_grids", "grad_rgb", "grad_xy"), got, cpu):
         if b is None:
             continue
-        if label == "grad_grids":
+        if label == "grad_grids" and not same_runs:
             torch.testing.assert_close(a.cpu(), b, rtol=1e-4 if dtype == torch.float32 else 1e-12,
                                        atol=1e-4 if dtype == torch.float32 else 1e-12, msg=label)
         else:
@@ -127,6 +135,22 @@ def test_cuda_native_bilagrid_errors_and_empty_batch():
         torch.ops.bilateral_slice.bilagrid_forward(grids, rgb, rgb.new_empty(0), index.cpu(), 7, 9)
     out = bg.bilagrid_slice(grids, rgb[:0], index[:0], None, 7, 9, backend="native")
     assert out.shape == (0, 63, 3) and out.is_cuda
+
+
+@pytest.mark.parametrize("bad", [2, -1])
+def test_cuda_native_bilagrid_grid_index_out_of_range_is_a_device_side_assert(bad):
+    # Checked on the device, without a host sync: the error comes at the next synchronising
+    # call and leaves the CUDA context unusable, so it runs in a child process.
+    code = ("import torch\nfrom bilateral_slice import bilagrid as bg\n"
+            "g = torch.zeros(2, 12, 2, 2, 2, device='cuda'); rgb = torch.rand(1, 6, 3, device='cuda')\n"
+            f"bg.bilagrid_slice(g, rgb, torch.tensor([{bad}], device='cuda'), None, 2, 3, backend='native')\n"
+            "torch.cuda.synchronize()\n")
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p))
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, env=env,
+                          timeout=300)
+    assert done.returncode != 0
+    assert "device-side assert" in done.stderr, done.stderr[-2000:]
 
 
 @pytest.mark.parametrize("explicit", [False, True])

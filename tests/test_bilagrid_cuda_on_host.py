@@ -5,7 +5,7 @@ garbage-filled shared memory), run as the launcher runs it (host_sim/bilagrid_ha
 and compared with the float64 reference (bilateral_slice/_bilagrid_reference.py) and with
 the native CPU kernels: the pixel centres and explicit xy, one and several grids, grid
 gradients of one and of several runs, partials in shared and in global memory, non-finite
-inputs, the same bits twice.
+inputs, the same bits twice, grid_index out of range failing the device-side assert.
 
 What the simulation cannot see: races between threads of a warp or block that the
 barriers would not order on a card (each partial element has one owning thread, which is
@@ -45,7 +45,7 @@ def _host_source(text):
     assert shared in text, "the dynamic shared memory declaration was not found: update _host_source"
     text = text.replace(shared, "unsigned char* smem_raw = sim_shared_memory;")
     text, launches = re.subn(r"(\w+(?:<[^<>;]*>)?)<<<(.*?)>>>\(", r"sim_launch(\1, \2, ", text, flags=re.S)
-    assert launches == 4, "the kernel launches were not found: update _host_source"
+    assert launches == 5, "the kernel launches were not found: update _host_source"
     return '#include "cuda_host_sim.h"\n#define __CUDACC__\n' + text
 
 
@@ -72,40 +72,42 @@ def _inputs(case, dtype):
     return make_inputs(case, dtype, case["seed"])
 
 
-def _run(harness, workdir, case, inputs, shared_limit):
-    """The kernels as the launcher runs them (its used grids, channel-last, and slots):
-    (out, grad_grids, grad_rgb, grad_xy or None), and the grid gradient's plan."""
+def _harness(harness, workdir, case, inputs, shared_limit):
+    """The harness on `inputs` in workdir: its completed process."""
     grids, rgb, xy, index, gout = inputs
     workdir.mkdir()
-    used, slot = torch.unique(index, sorted=True, return_inverse=True)
-    gridT = grids[used].permute(0, 2, 3, 4, 1).contiguous()
-    files = {"gridT": gridT, "slot": slot, "rgb": rgb, "grad_out": gout}
+    files = {"grids": grids, "index": index, "rgb": rgb, "grad_out": gout}
     if xy is not None:
         files["xy"] = xy
     for name, t in files.items():
         t.contiguous().numpy().tofile(workdir / name)
-    np_dtype = np.float32 if rgb.dtype == torch.float32 else np.float64
     B, P, _ = rgb.shape
-    args = ["f32" if np_dtype == np.float32 else "f64", len(used), case["L"], case["GH"], case["GW"], B, P,
+    args = ["f32" if rgb.dtype == torch.float32 else "f64", grids.shape[0], case["L"], case["GH"], case["GW"], B, P,
             case["H"], case["W"], int(xy is None), shared_limit]
-    done = subprocess.run([str(harness), *map(str, args)], cwd=workdir, capture_output=True, text=True)
+    return subprocess.run([str(harness), *map(str, args)], cwd=workdir, capture_output=True, text=True)
+
+
+def _run(harness, workdir, case, inputs, shared_limit):
+    """The kernels as the launcher runs them (the grids as the op takes them, grid_index on
+    the device): (out, grad_grids, grad_rgb, grad_xy or None), and the grid gradient's plan."""
+    grids, rgb, xy, _, _ = inputs
+    done = _harness(harness, workdir, case, inputs, shared_limit)
     assert done.returncode == 0, done.stderr
     plan = dict(zip(*[iter(done.stdout.split())] * 2))
+    np_dtype = np.float32 if rgb.dtype == torch.float32 else np.float64
+    B, P, _ = rgb.shape
 
     def read(name, shape):
         return torch.from_numpy(np.fromfile(workdir / name, dtype=np_dtype).reshape(shape))
 
-    grad_gridT = read("grad_gridT", gridT.shape)
-    grad_grids = torch.zeros_like(grids)
-    grad_grids[used] = grad_gridT.permute(0, 4, 1, 2, 3)
     grad_xy = None if xy is None else read("grad_xy", (B, P, 2))
-    return (read("out", (B, P, 3)), grad_grids, read("grad_rgb", (B, P, 3)), grad_xy), {k: int(v) for k, v in
-                                                                                          plan.items()}
+    return (read("out", (B, P, 3)), read("grad_grids", grids.shape), read("grad_rgb", (B, P, 3)), grad_xy), \
+        {k: int(v) for k, v in plan.items()}
 
 
-# index: each image's grid; "runs": the grid gradient's plan the case is for (one run, or
-# several: more than 4096 pixels of one grid); 16x16x8 float64 partials (196 KB) fit an
-# H100's opt-in limit but not an sm_86's.
+# index: each image's grid (grids no image uses get a zero gradient); the grid gradient's
+# runs: one an image, or several where an image has more than 4096 pixels; 16x16x8 float64
+# partials (196 KB) fit an H100's opt-in limit but not an sm_86's.
 CASES = {
     "centres-one-grid": dict(N=1, L=4, GH=5, GW=6, B=1, H=7, W=9, xy="none", index=[0], seed=1),
     "explicit-several-grids": dict(N=3, L=3, GH=4, GW=5, B=3, H=6, W=7, xy="outside", index=[2, 0, 2], seed=2),
@@ -114,13 +116,16 @@ CASES = {
                                                 index=[0, 2, 0], seed=4),
     "lib-bilagrid-16x16x8": dict(N=2, L=8, GH=16, GW=16, B=1, H=70, W=75, xy="none", index=[1], seed=5),
     "tiny-grid": dict(N=1, L=1, GH=1, GW=2, B=2, H=3, W=1, xy="outside", index=[0, 0], seed=6),
+    "explicit-one-image-a-grid": dict(N=4, L=3, GH=4, GW=5, B=3, H=20, W=30, xy="outside", index=[3, 0, 1],
+                                      seed=7),
 }
 LIMITS = {"shared": H100_OPTIN, "global": 0}
 
 
 def _check_plan(case, plan, limit):
-    grid_pixels = max(case["index"].count(k) for k in set(case["index"])) * case["H"] * case["W"]
-    assert (plan["buffers"] > 0) == (grid_pixels > 4096), plan
+    # from the shapes only: these cases' runs are 4096 pixels, cut within each image
+    runs_per_image = math.ceil(case["H"] * case["W"] / 4096)
+    assert plan["runs_per_image"] == runs_per_image and plan["runs"] == case["B"] * runs_per_image, plan
     assert plan["shared"] == int(limit > 0), plan
 
 
@@ -154,19 +159,24 @@ NATIVE_CPU = pytest.mark.skipif(bilagrid_unavailable_reason("native", "cpu") is 
 
 @NATIVE_CPU
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("name", ["explicit-several-grids", "centres-several-runs"])
+@pytest.mark.parametrize("name", ["explicit-several-grids", "centres-several-runs", "centres-one-grid",
+                                  "explicit-one-image-a-grid"])
 def test_bilagrid_cuda_on_host_pixels_have_the_cpu_kernels_bits(harness, tmp_path, name, dtype):
     # The per-pixel arithmetic is one header (csrc/bilagrid/geometry.h): the output and the
-    # rgb and xy gradients equal the native CPU kernels' bit for bit; the grid gradient
-    # sums its runs in another split (close, not equal, in float32).
+    # rgb and xy gradients equal the native CPU kernels' bit for bit. The grid gradient adds
+    # each pixel's terms in the CPU's order within a run; where every grid has at most one
+    # image of one run on both (at most 4096 pixels), its sums are the CPU's, bit for bit;
+    # elsewhere the runs are cut otherwise (close, not equal, in float32).
     case = CASES[name]
     inputs = _inputs(case, dtype)
-    got, _ = _run(harness, tmp_path / "run", case, inputs, H100_OPTIN)
+    got, plan = _run(harness, tmp_path / "run", case, inputs, H100_OPTIN)
     cpu = run("native", case, inputs)
+    same_runs = plan["runs_per_image"] == 1 and len(set(case["index"])) == len(case["index"])
+    assert same_runs == (name in ("centres-one-grid", "explicit-one-image-a-grid"))
     for label, a, b in zip(("out", "grad_grids", "grad_rgb", "grad_xy"), got, cpu):
         if b is None:
             continue
-        if label == "grad_grids":
+        if label == "grad_grids" and not same_runs:
             tol = 1e-12 if dtype == torch.float64 else 1e-4
             torch.testing.assert_close(a, b, rtol=tol, atol=tol, msg=label)
         else:
@@ -205,3 +215,13 @@ def test_bilagrid_cuda_on_host_same_bits_twice(harness, tmp_path):
         if a is not None:
             assert torch.equal(a, b)
             assert torch.equal(a, c)  # the same sums in the same order, wherever the partial lives
+
+
+@pytest.mark.parametrize("index", [[0, 3], [-1, 0]])
+def test_bilagrid_cuda_on_host_grid_index_out_of_range_fails_the_device_assert(harness, tmp_path, index):
+    # The launcher reads nothing back from the device: grid_index's range is a device-side
+    # assert in the kernels (on a card: "device-side assert triggered" at the next sync).
+    case = dict(CASES["explicit-several-grids"], B=2, index=index)
+    done = _harness(harness, tmp_path / "run", case, _inputs(case, torch.float64), H100_OPTIN)
+    assert done.returncode != 0
+    assert "grid_index must lie in [0, N)" in done.stderr, done.stderr[-2000:]

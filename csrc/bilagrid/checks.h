@@ -1,6 +1,7 @@
 // The argument checks of bilagrid_slice's native ops (the public torch.ops boundary), shared
 // by the CPU (cpu/bilagrid_cpu.cpp) and CUDA (cuda/bilagrid_cuda.cpp) registrations, and the
-// grids both take: the ones grid_index uses, channel-last.
+// CPU kernels' grids: the ones grid_index uses, channel-last. Nothing here reads a CUDA
+// tensor's data (no host sync): the CUDA kernels assert grid_index's range on the device.
 #pragma once
 
 #include <ATen/ATen.h>
@@ -52,7 +53,7 @@ inline Shape check_args(const at::Tensor& grids, const at::Tensor& rgb, const at
                    grid_index.scalar_type());
   TORCH_CHECK_VALUE(grid_index.dim() == 1 && grid_index.size(0) == s.B,
                     "bilagrid_slice: grid_index must be (B,) = (", s.B, ",), got ", grid_index.sizes());
-  if (s.B > 0) {
+  if (device == c10::DeviceType::CPU && s.B > 0) {  // CUDA: cuda/bilagrid_kernels.cuh, gather_grids
     const auto lo = grid_index.min().item<int64_t>(), hi = grid_index.max().item<int64_t>();
     TORCH_CHECK_INDEX(lo >= 0 && hi < s.N, "bilagrid_slice: grid_index must lie in [0, ", s.N, "), got values in [",
                       lo, ", ", hi, "]");

@@ -1,10 +1,11 @@
 // Runs bilagrid_slice's CUDA kernels (csrc/bilagrid/cuda/bilagrid_kernels.cu) on the host
 // simulation, as the launcher (bilagrid_cuda.cpp) calls them. Inputs and outputs are raw
-// files in the working directory, of the dtype named by the first argument: gridT (slots,
-// L, GH, GW, 12), slot (B,) int64, rgb (B, P, 3), xy (B, P, 2; absent for the centres),
-// grad_out (B, P, 3) in; out, grad_rgb, grad_xy, grad_gridT out. Prints the grid
-// gradient's plan: "runs R buffers K shared S".
-// Arguments: f32|f64 slots L GH GW B P H W centres shared_limit
+// files in the working directory, of the dtype named by the first argument: grids (N, 12,
+// L, GH, GW), index (B,) int64, rgb (B, P, 3), xy (B, P, 2; absent for the centres),
+// grad_out (B, P, 3) in; out, grad_rgb, grad_xy, grad_grids out. Prints the grid
+// gradient's plan: "run R runs_per_image K runs M shared S". A grid_index out of range
+// fails the device-side assert (here: abort, its message on stderr).
+// Arguments: f32|f64 N L GH GW B P H W centres shared_limit
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -31,28 +32,30 @@ static void save(const char* name, const std::vector<T>& v) {
 }
 
 template <typename T>
-static int run(const Shape& s, int64_t slots, int64_t shared_limit) {
+static int run(const Shape& s, int64_t shared_limit) {
   const size_t cellsC = s.cells() * kCoefs, pixels = s.B * s.P;
-  const auto gridT = load<T>("gridT", slots * cellsC);
-  const auto slot = load<int64_t>("slot", s.B);
+  const auto grids = load<T>("grids", s.N * cellsC);
+  const auto index = load<int64_t>("index", s.B);
   const auto rgb = load<T>("rgb", pixels * 3), grad_out = load<T>("grad_out", pixels * 3);
   const auto xy = s.centres ? std::vector<T>() : load<T>("xy", pixels * 2);
   const T nan = T(std::nan(""));
-  std::vector<T> out(pixels * 3, nan), grad_rgb(pixels * 3, nan), grad_xy(pixels * 2, nan),
-      grad_gridT(slots * cellsC, nan);
+  std::vector<T> gridT(s.B * cellsC, nan), out(pixels * 3, nan), grad_rgb(pixels * 3, nan),
+      grad_xy(pixels * 2, nan), grad_grids(s.N * cellsC, nan);
   const T* xy_p = s.centres ? nullptr : xy.data();
-  int err = cuda::forward(s, gridT.data(), slot.data(), rgb.data(), xy_p, out.data(), nullptr);
-  err |= cuda::backward_pixels(s, gridT.data(), slot.data(), rgb.data(), xy_p, grad_out.data(), grad_rgb.data(),
+  int err = cuda::gather_grids(s, grids.data(), index.data(), gridT.data(), nullptr);
+  err |= cuda::forward(s, gridT.data(), rgb.data(), xy_p, out.data(), nullptr);
+  err |= cuda::backward_pixels(s, gridT.data(), rgb.data(), xy_p, grad_out.data(), grad_rgb.data(),
                                s.centres ? nullptr : grad_xy.data(), nullptr);
-  const cuda::GridGradPlan plan = cuda::plan_grid_gradient(s, slot.data(), slots, sizeof(T), shared_limit);
+  const cuda::GridGradPlan plan = cuda::plan_grid_gradient(s, sizeof(T), shared_limit);
   std::vector<T> work(cuda::grid_gradient_workspace(s, plan), nan);
-  err |= cuda::backward_grid(s, plan, plan.table.data(), rgb.data(), xy_p, grad_out.data(), work.data(),
-                             grad_gridT.data(), nullptr);
-  std::printf("runs %lld buffers %lld shared %d\n", (long long)plan.runs, (long long)plan.buffers, int(plan.shared));
+  err |= cuda::backward_grid(s, plan, index.data(), rgb.data(), xy_p, grad_out.data(), work.data(), grad_grids.data(),
+                             nullptr);
+  std::printf("run %lld runs_per_image %lld runs %lld shared %d\n", (long long)plan.run,
+              (long long)plan.runs_per_image, (long long)plan.runs, int(plan.shared));
   save("out", out);
   save("grad_rgb", grad_rgb);
   save("grad_xy", grad_xy);
-  save("grad_gridT", grad_gridT);
+  save("grad_grids", grad_grids);
   return err;
 }
 
@@ -60,7 +63,7 @@ int main(int argc, char** argv) {
   if (argc != 12) return 2;
   int64_t v[10];
   for (int i = 0; i < 10; ++i) v[i] = std::atoll(argv[2 + i]);
-  const int64_t slots = v[0], shared_limit = v[9];
-  const Shape s{0, v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8] != 0};
-  return std::strcmp(argv[1], "f32") == 0 ? run<float>(s, slots, shared_limit) : run<double>(s, slots, shared_limit);
+  const Shape s{v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8] != 0};
+  const int64_t shared_limit = v[9];
+  return std::strcmp(argv[1], "f32") == 0 ? run<float>(s, shared_limit) : run<double>(s, shared_limit);
 }

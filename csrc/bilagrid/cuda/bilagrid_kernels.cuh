@@ -2,15 +2,18 @@
 // pointers, sizes and a stream. The torch-facing launcher is bilagrid_cuda.cpp. Every
 // launching function returns the launch's error code (cudaSuccess when all succeeded).
 //
-// Layouts, as the CPU kernels take them: gridT (slots, L, GH, GW, 12), the grids that
-// grid_index uses, channel-last (checks.h, channel_last); slot (B,) each image's grid among
-// them; rgb, out, grad_output (B, P, 3); xy (B, P, 2) or null for the pixel centres.
+// Nothing here reads device data on the host: grid_index's range is asserted on the device
+// (gather_grids), and the grid gradient's plan depends on the shapes only, so a call queues
+// its kernels without waiting for the device.
+//
+// Layouts: grids (N, 12, L, GH, GW) as the op takes them; gridT (B, L, GH, GW, 12), each
+// image's grid channel-last (gather_grids); rgb, out, grad_output (B, P, 3); xy (B, P, 2) or
+// null for the pixel centres.
 #pragma once
 
 #include <cuda_runtime.h>
 
 #include <cstdint>
-#include <vector>
 
 #include "../geometry.h"
 
@@ -18,45 +21,46 @@ namespace bilateral_slice {
 namespace bilagrid {
 namespace cuda {
 
+// gridT[b] = grids[grid_index[b]] channel-last. A grid_index outside [0, N) fails the launch
+// with a device-side assert (as PyTorch's index kernels do): the next synchronising call
+// raises, and the CUDA context is unusable after it.
+template <typename T>
+cudaError_t gather_grids(const Shape& s, const T* grids, const int64_t* grid_index, T* gridT, cudaStream_t stream);
+
 // out from gridT at each pixel's taps.
 template <typename T>
-cudaError_t forward(const Shape& s, const T* gridT, const int64_t* slot, const T* rgb, const T* xy, T* out,
-                    cudaStream_t stream);
+cudaError_t forward(const Shape& s, const T* gridT, const T* rgb, const T* xy, T* out, cudaStream_t stream);
 
 // grad_rgb (B, P, 3) and grad_xy (B, P, 2), either null where not needed.
 template <typename T>
-cudaError_t backward_pixels(const Shape& s, const T* gridT, const int64_t* slot, const T* rgb, const T* xy,
-                            const T* grad_output, T* grad_rgb, T* grad_xy, cudaStream_t stream);
+cudaError_t backward_pixels(const Shape& s, const T* gridT, const T* rgb, const T* xy, const T* grad_output,
+                            T* grad_rgb, T* grad_xy, cudaStream_t stream);
 
-// The grid gradient's plan, made on the host from the images' slots (its runs depend on
-// the shapes only, so the bits do): per used grid, its images in batch order, their pixels
-// cut into runs of one length; one thread block sums each run into a partial gradient of
-// its own, in shared memory where it fits, else in global memory; the partials of a grid
-// are then added in run order. A grid with one run writes its gradient directly.
+// The grid gradient's plan, from the shapes only (so the bits depend on them only): each
+// image's pixels cut into runs of one length; one thread block sums each run into a
+// partial gradient of its own in the workspace (accumulated in shared memory where it
+// fits, else in place); then each grid n adds, in a fixed order, the partials of the
+// images b with grid_index[b] == n in increasing b, each image's runs in order.
 struct GridGradPlan {
-  int64_t slots = 0, runs = 0, run = 0;  // run: the pixels of a run (the last of a grid fewer)
-  int64_t buffers = 0;                   // partial gradients in the workspace
-  bool shared = false;                   // the partial in shared memory (else in global memory)
-  int64_t shared_bytes = 0;              // dynamic shared memory per block
-  // The table the kernels read (copied to the device by the caller), int64:
-  // [runs x (slot, begin, end, buffer)] [first run of each slot, slots + 1]
-  // [first image of each slot, slots + 1] [the images by slot, B]; begin and end count
-  // the pixels of the slot's images concatenated; buffer -1: the slot's gradient itself.
-  std::vector<int64_t> table;
+  int64_t run = 0;             // the pixels of a run (an image's last run fewer)
+  int64_t runs_per_image = 0;  // ceil(P / run)
+  int64_t runs = 0;            // B * runs_per_image: the partials in the workspace
+  bool shared = false;         // the partial accumulated in shared memory (else in global memory)
+  int64_t shared_bytes = 0;    // dynamic shared memory per block
 };
 
-// `slot` on the host; shared_limit: the bytes of dynamic shared memory a block may opt in
-// to on this device (the partial goes to global memory where it does not fit).
-GridGradPlan plan_grid_gradient(const Shape& s, const int64_t* slot, int64_t slots, int64_t element_bytes,
-                                int64_t shared_limit);
+// shared_limit: the bytes of dynamic shared memory a block may opt in to on this device
+// (the partial stays in global memory where it does not fit).
+GridGradPlan plan_grid_gradient(const Shape& s, int64_t element_bytes, int64_t shared_limit);
 
 // Elements of T the workspace holds for this plan.
 int64_t grid_gradient_workspace(const Shape& s, const GridGradPlan& plan);
 
-// grad_gridT (slots, L, GH, GW, 12), every element written; table: plan.table on the device.
+// grad_grids (N, 12, L, GH, GW), every element written (zero for a grid no image uses);
+// grid_index (B,) on the device, its range asserted here too.
 template <typename T>
-cudaError_t backward_grid(const Shape& s, const GridGradPlan& plan, const int64_t* table, const T* rgb, const T* xy,
-                          const T* grad_output, T* work, T* grad_gridT, cudaStream_t stream);
+cudaError_t backward_grid(const Shape& s, const GridGradPlan& plan, const int64_t* grid_index, const T* rgb,
+                          const T* xy, const T* grad_output, T* work, T* grad_grids, cudaStream_t stream);
 
 }  // namespace cuda
 }  // namespace bilagrid
