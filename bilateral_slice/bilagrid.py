@@ -81,7 +81,8 @@ def bilagrid_slice(grids, rgb, grid_index, xy=None, height=0, width=0, backend="
         xy, height, width = None, 1, rgb.shape[1]  # no pixels: the op's empty xy, as 1 x P centres
     xy_t = rgb.new_empty(0) if xy is None else xy
     ops.check_canonical(grids, rgb, xy_t, grid_index, height, width)
-    name = resolve_backend(backend, rgb.device, rgb.dtype, unavailable=bilagrid_unavailable_reason)
+    name = resolve_backend(backend, rgb.device, rgb.dtype, unavailable=bilagrid_unavailable_reason,
+                           op="bilagrid_slice")
     if name == "reference":
         if not torch.compiler.is_compiling() and grid_index.numel():  # the fused ops check it themselves
             lo, hi = int(grid_index.min()), int(grid_index.max())
