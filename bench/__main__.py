@@ -7,6 +7,7 @@
   train     gave.train's step on real pairs: samples/s, peak memory, stage by stage
   identity  digests of the op's outputs and gradients, to compare two builds bit for bit
   bilagrid  bilateral_slice.bilagrid (3DGS bilateral grids) against lib_bilagrid's formula and fused-bilagrid
+  register  gave.register's methods frame to frame on the shared 7-Scenes frames: pairs/s each
 
 Each prints Markdown and writes it, with the raw numbers as JSON, under
 bench/results/<machine>/ (the card or the CPU).
@@ -172,6 +173,15 @@ def _parser():
     bgp.add_argument("--warmup", type=whole_number(0), default=2)
     bgp.add_argument("--repeat", type=whole_number(1), default=5)
     bgp.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
+    reg = sub.add_parser("register", help="gave.register's methods frame to frame on real frames: pairs/s each")
+    reg.add_argument("--device", type=_device, default="cpu")
+    reg.add_argument("--root", default=SEVEN_SCENES,
+                     help="an RGB-D sequence in the 3DMatch layout (default: the shared 7-Scenes frames)")
+    reg.add_argument("--methods", default=None, help="comma-separated (default: every gave.register method)")
+    reg.add_argument("--spacing", type=whole_number(1), default=5, help="files between the frames of a pair")
+    reg.add_argument("--warmup", type=whole_number(0), default=2)
+    reg.add_argument("--repeat", type=whole_number(1), default=10)
+    reg.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     idn = sub.add_parser("identity", help="digests of the native op's outputs and gradients (bit identity of builds)")
     idn.add_argument("--device", type=_device, default="cpu")
     idn.add_argument("--out", default=None, metavar="JSON", help="where this build's digests go")
@@ -180,6 +190,37 @@ def _parser():
     idn.add_argument("--labels", default="old,new", help="what to call OLD and NEW in the table")
     idn.add_argument("--markdown", default=None, metavar="MD", help="with --compare: where the table goes")
     return p
+
+
+def run_register(args):
+    import torch
+
+    from gave.register import METHODS
+
+    from . import register, system
+
+    if not os.path.isdir(args.root):
+        sys.exit(f"bench register: --root: no folder {args.root} (the shared 7-Scenes frames are not beside this clone)")
+    methods = args.methods.split(",") if args.methods else list(METHODS)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        sys.exit(f"bench register: --methods: unknown {unknown}; choose from {', '.join(METHODS)}")
+    device = torch.device(args.device)
+    info = system.describe(device)
+    load_before = os.getloadavg()[0]
+    result = {"methods": register.run(methods, args.root, device, args.spacing, args.warmup, args.repeat,
+                                      lambda m: print(m, file=sys.stderr, flush=True)),
+              "system": info, "root": os.path.basename(os.path.normpath(args.root)), "spacing": args.spacing,
+              "size": 128, "checkpoint": "gave/weights (the shipped GAVE)",
+              "load_average_1min": [load_before, os.getloadavg()[0]]}
+    title = (f"# gave.register, frame to frame ({device.type}): {result['root']} every {args.spacing}th file, "
+             f"128x128, {args.repeat} pairs a method after {args.warmup} of warm-up")
+    load = (f"The machine's load average (1 min) was {load_before:.1f} before and {os.getloadavg()[0]:.1f} after, "
+            f"on {os.cpu_count()} cores: where it exceeds them, wall time holds waits for other processes, CPU time not.")
+    markdown = "\n".join([title, "", system.markdown_header(info), "", load, "", register.markdown(result["methods"]),
+                          ""])
+    print(markdown)
+    _write(args.out or os.path.join(RESULTS, system.machine_slug(info)), f"register_{device.type}", markdown, result)
 
 
 def run_bilagrid(args):
@@ -480,6 +521,8 @@ def main():
         run_identity(args)
     elif args.command == "bilagrid":
         run_bilagrid(args)
+    elif args.command == "register":
+        run_register(args)
 
 
 if __name__ == "__main__":

@@ -273,3 +273,13 @@ def test_an_existing_out_is_not_overwritten(capsys, frames, tmp_path):
     (run / "notes.txt").write_text("mine")
     _fails(capsys, ["sequence", str(tmp_path), "--method", "sift", "--out", str(run)], 1, "--out", "exists")
     assert (run / "notes.txt").read_text() == "mine"
+
+
+def test_register_benchmark_times_each_method_frame_to_frame(seven_scenes):
+    from bench import register as bench_register
+
+    result = bench_register.run(["sift"], seven_scenes, torch.device("cpu"), warmup=1, repeat=2, progress=lambda m: None)
+    r = result["sift"]
+    assert r["pairs"] == 2 and r["median_s"] > 0 and r["pairs_per_s"] == pytest.approx(1 / r["median_s"])
+    assert 0 < r["median_cpu_s"]
+    assert "| sift |" in bench_register.markdown(result)
