@@ -215,27 +215,35 @@ class Registrar:
                                       prepare_frame(rgb1, depth1, K, depth_scale, self.size, ("rgb1", "depth1")),
                                       index)
 
-    def register_prepared(self, view0, view1, index=0):
-        """register() of two prepare_frame() results."""
+    def register_prepared(self, view0, view1, index=0, gave=None):
+        """register() of two prepare_frame() results. gave: for the method gave+icp, the
+        (pose, PairResult) of the method gave on this pair (same checkpoint, size, seed and
+        index), refined instead of computed again (a sequence run with both methods);
+        its seconds count in the result's."""
         start = time.perf_counter()
         (r0, d0, K), (r1, d1, _) = view0, view1
-        b = {"rgb0": r0[None], "depth0": d0[None], "rgb1": r1[None], "depth1": d1[None],
-             "K": torch.tensor(K, dtype=torch.float32)[None], "Rt": torch.eye(3, 4)[None]}
-        b = {k: v.to(self.device) for k, v in b.items()}
-        Rt, matches = self._method(b, index)
-        Rt = Rt[0].detach().cpu().double().numpy()
+        if gave is not None and self.method == "gave+icp":
+            Rt, matched, before = gave[0][:3], gave[1].matched, gave[1].seconds
+        else:
+            b = {"rgb0": r0[None], "depth0": d0[None], "rgb1": r1[None], "depth1": d1[None],
+                 "K": torch.tensor(K, dtype=torch.float32)[None], "Rt": torch.eye(3, 4)[None]}
+            b = {k: v.to(self.device) for k, v in b.items()}
+            Rt, matches = self._method(b, index)
+            Rt, before = Rt[0].detach().cpu().double().numpy(), 0.0
+            matched = None if matches is None else [m.detach().cpu().double().numpy() for m in matches[0][:2]]
         p0, p1 = _points(d0, K), _points(d1, K)
         if self.method == "gave+icp":
             Rt = open3d_baselines.icp_refine(p0, p1, Rt)
         result = PairResult(self.method)
-        if matches is not None:
-            m0, m1 = (m.detach().cpu().double().numpy() for m in matches[0][:2])
+        result.matched = matched  # (frame 0's, frame 1's matched points); not a field: not in the JSON
+        if matched is not None:
+            m0, m1 = matched
             result.matches = len(m0)
             result.inliers = int((np.linalg.norm(m0 @ Rt[:3, :3].T + Rt[:3, 3] - m1, axis=1) < INLIER_M).sum())
         result.fitness = _fitness(p0, p1, Rt)
         pose = np.eye(4)
         pose[:3] = Rt
-        result.seconds = time.perf_counter() - start
+        result.seconds = before + time.perf_counter() - start
         return pose, result
 
 
@@ -290,10 +298,11 @@ def _read_frame(frame, depth_scale):
     return rgb, raw.astype(np.int64), frame.depth_scale if depth_scale is None else depth_scale
 
 
-def register_sequence(frames, registrar, depth_scale=None, progress=True, fusion=None):
+def register_sequence(frames, registrar, depth_scale=None, progress=True, fusion=None, gave=None):
     """Relative poses of each frame to the one before it in `frames` (N - 1, 4, 4), and the
     PairResults; fusion (a gave.cloud.Fusion), where given, gets every frame at its own
-    resolution along the chained trajectory."""
+    resolution along the chained trajectory. gave: the method gave's (relative poses,
+    results) on these frames, which the method gave+icp refines (Registrar.register_prepared)."""
     from tqdm import tqdm
 
     if len(frames) < 2:
@@ -311,7 +320,8 @@ def register_sequence(frames, registrar, depth_scale=None, progress=True, fusion
             if view[1].shape != previous[1].shape or raw.shape != previous_shape:
                 raise DataError(f"frames of different sizes: {frame.depth} is {raw.shape[1]}x{raw.shape[0]}, the "
                                 f"frame before it {previous_shape[1]}x{previous_shape[0]}")
-            rel, result = registrar.register_prepared(previous, view, k - 1)
+            rel, result = registrar.register_prepared(previous, view, k - 1,
+                                                      None if gave is None else (gave[0][k - 1], gave[1][k - 1]))
             relative.append(rel)
             results.append(result)
             pose = pose @ np.linalg.inv(rel)
@@ -369,14 +379,15 @@ def run_sequence(folder, methods, out, dataset="auto", spacing=1, checkpoint=Non
     truth = np.stack([f.pose for f in frames]) if all(f.pose is not None for f in frames) else None
     if truth is not None:
         truth = np.linalg.inv(truth[0]) @ truth  # the first camera is the world, as in the estimate
-    metrics, estimates = {}, {}
-    for method in methods:
+    metrics, estimates, runs = {}, {}, {}
+    for method in sorted(methods, key=lambda m: m != "gave"):  # gave first: gave+icp refines its poses
         registrar = Registrar(method, checkpoint, device, size, seed)
         where = out if len(methods) == 1 else os.path.join(out, method)
         os.makedirs(where, exist_ok=True)
         fusion = Fusion(voxel)
         start = time.perf_counter()
-        relative, results = register_sequence(frames, registrar, depth_scale, progress, fusion)
+        relative, results = runs[method] = register_sequence(frames, registrar, depth_scale, progress, fusion,
+                                                             runs.get("gave") if method == "gave+icp" else None)
         seconds = sum(r.seconds for r in results)
         estimates[method] = trajectory.chain(relative)
         trajectory.write_tum(os.path.join(where, "trajectory.txt"), stamps, estimates[method])
@@ -386,11 +397,12 @@ def run_sequence(folder, methods, out, dataset="auto", spacing=1, checkpoint=Non
     info = {"folder": folder, "frames": len(frames), "spacing": spacing, "size": size, "seed": seed,
             "checkpoint": checkpoint or (DEFAULT_CHECKPOINT if any(m.startswith("gave") for m in methods) else None),
             "ground_truth": truth is not None, "methods": metrics}
+    info["methods"] = {m: metrics[m] for m in methods}
     _write_json(os.path.join(out, "metrics.json"), info)
-    md = table(metrics)
+    md = table(info["methods"])
     with open(os.path.join(out, "metrics.md"), "w", encoding="utf-8") as f:
         f.write(md + "\n")
-    trajectory.plot(os.path.join(out, "trajectory.png"), estimates, truth,
+    trajectory.plot(os.path.join(out, "trajectory.png"), {m: estimates[m] for m in methods}, truth,
                     f"{os.path.basename(os.path.normpath(folder))}: {len(frames)} frames, spacing {spacing}, "
                     f"{size}x{size}")
     return info, md

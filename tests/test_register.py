@@ -146,20 +146,22 @@ def _write_frames(folder, images, K, poses):
 
 
 def test_sequence_writes_trajectory_metrics_picture_and_cloud(tmp_path, synthetic_pair):
-    """Three frames of a synthetic room (0 -> 1 -> 0 again), SIFT and GAVE side by side: the
-    TUM trajectory holds the chained poses, metrics.json the ATE and RPE of each method
-    (equal to gave.trajectory's on those poses), cloud.ply opens in Open3D."""
+    """Three frames of a synthetic room (0 -> 1 -> 0 again), GAVE, GAVE + ICP (refining
+    GAVE's poses of the same run) and SIFT side by side: the TUM trajectory holds the
+    chained poses, metrics.json the ATE and RPE of each method (equal to gave.trajectory's
+    on those poses), cloud.ply opens in Open3D."""
     o3d = pytest.importorskip("open3d")
     images, K, rel = synthetic_pair
     frames = [(images[0], images[1]), (images[2], images[3]), (images[0], images[1])]
     truth = [np.eye(4), np.linalg.inv(rel), np.eye(4)]
     _write_frames(str(tmp_path / "seq"), frames, K, truth)
     out = str(tmp_path / "run")
-    info = register.run(["sequence", str(tmp_path / "seq"), "--methods", "gave,sift", "--out", out, "--quiet"])
+    info = register.run(["sequence", str(tmp_path / "seq"), "--methods", "sift,gave+icp,gave", "--out", out,
+                         "--quiet"])
     with open(os.path.join(out, "metrics.json"), encoding="utf-8") as f:
         saved = json.load(f)
-    assert saved["frames"] == 3 and saved["ground_truth"] and set(saved["methods"]) == {"gave", "sift"}
-    for method in ("gave", "sift"):
+    assert saved["frames"] == 3 and saved["ground_truth"] and list(saved["methods"]) == ["sift", "gave+icp", "gave"]
+    for method in ("gave", "gave+icp", "sift"):
         stamps, poses = trajectory.read_tum(os.path.join(out, method, "trajectory.txt"))
         np.testing.assert_array_equal(stamps, [0, 1, 2])
         m = saved["methods"][method]
