@@ -26,9 +26,11 @@ import argparse
 import dataclasses
 import json
 import os
+import re
 import sys
 import time
 from importlib import resources
+from typing import Optional
 
 import numpy as np
 import torch
@@ -88,9 +90,9 @@ class PairResult:
     and the seconds it took."""
 
     method: str
-    inliers: int = None
-    matches: int = None
-    fitness: float = None
+    inliers: Optional[int] = None
+    matches: Optional[int] = None
+    fitness: Optional[float] = None
     seconds: float = 0.0
 
 
@@ -116,8 +118,8 @@ def _depth_metres(depth, depth_scale, name):
     if not NEAREST_M <= median <= FARTHEST_M:
         where = (f"with depth scale {depth_scale:g} units per metre" if depth_scale else "as float metres")
         raise DepthScaleError(f"{name}: {where} the scene's median depth is {median:.4g} m, outside "
-                          f"{NEAREST_M:g}-{FARTHEST_M:g} m: check the depth scale (1000 for Kinect/RealSense "
-                          f"PNGs in millimetres, 5000 for TUM)")
+                              f"{NEAREST_M:g}-{FARTHEST_M:g} m: check the depth scale (1000 for Kinect/RealSense "
+                              f"PNGs in millimetres, 5000 for TUM)")
     return metres
 
 
@@ -262,11 +264,12 @@ def _frames_without_poses(folder):
     """A 3DMatch-layout folder without pose files: its frames, poses None."""
     K = read_intrinsics(os.path.join(folder, "camera-intrinsics.txt"))
     frames = []
-    for name in sorted(os.listdir(folder)):
-        if name.startswith("frame-") and name.endswith((".color.jpg", ".color.png")):
-            stem = os.path.join(folder, name.split(".")[0])
-            frames.append(Frame(os.path.join(folder, name), stem + ".depth.png", None, K, int(name[6:12])))
-    return frames
+    for name in os.listdir(folder):
+        m = re.fullmatch(r"frame-(\d+)\.color\.(?:png|jpg)", name)
+        if m:
+            stem = os.path.join(folder, f"frame-{m.group(1)}")
+            frames.append(Frame(os.path.join(folder, name), stem + ".depth.png", None, K, int(m.group(1))))
+    return sorted(frames, key=lambda f: f.number)
 
 
 def sequence_frames(folder, dataset="auto"):

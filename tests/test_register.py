@@ -176,6 +176,17 @@ def test_sequence_writes_trajectory_metrics_picture_and_cloud(tmp_path, syntheti
     assert Image.open(os.path.join(out, "trajectory.png")).size[0] > 400
 
 
+def test_a_sequence_without_poses_has_a_trajectory_and_no_errors(tmp_path):
+    images, K, rel = _synthetic_pair(size=32)
+    _write_frames(str(tmp_path / "seq"), [(images[0], images[1]), (images[2], images[3])], K, [None, None])
+    out = str(tmp_path / "run")
+    info = register.run(["sequence", str(tmp_path / "seq"), "--method", "sift", "--size", "32", "--out", out,
+                         "--quiet"])
+    assert not info["ground_truth"] and "ate" not in info["methods"]["sift"]
+    assert len(trajectory.read_tum(os.path.join(out, "trajectory.txt"))[1]) == 2
+    assert os.path.isfile(os.path.join(out, "trajectory.png")) and os.path.isfile(os.path.join(out, "cloud.ply"))
+
+
 # --- the command line's expected errors
 
 @pytest.fixture
