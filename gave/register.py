@@ -194,7 +194,10 @@ class Registrar:
         self.method, self.size, self.seed = method, size, seed
         self.device = pick_device("auto" if device is None else str(device))
         if method.startswith("o3d") or method == "gave+icp":
-            open3d_baselines.require()
+            try:
+                open3d_baselines.require()
+            except ImportError as e:
+                raise ImportError(f"method {method}: {e}; or choose a method without Open3D: gave or sift") from None
         self.checkpoint = None
         if method.startswith("gave"):
             self.checkpoint = checkpoint or default_checkpoint()
@@ -485,7 +488,7 @@ def _pair(args, parser):
     try:
         registrar = Registrar(args.method, args.checkpoint, args.device, args.size, args.seed)
     except ImportError as e:
-        parser.error(f"--method {args.method}: {e}")
+        parser.error(f"--{e}")
     pose, result = registrar.register_prepared(*views)
     with np.printoptions(precision=6, suppress=True):
         print(pose)

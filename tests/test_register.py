@@ -22,7 +22,6 @@ from gave.data.io import read_color, read_depth
 from gave.metrics import rotation_error, translation_error
 
 pytest.importorskip("cv2", reason="the SIFT method needs opencv-python-headless")
-REALSENSE = os.path.join(SHARED_DATA, "realsense-tabletop")
 
 
 def _needs(method):
