@@ -131,7 +131,11 @@ def plot(path, estimates, truth=None, title=""):
         xy = (pos - centre) @ axes.T
         top.plot(xy[:, 0], xy[:, 1], "-", lw=1.2, label=label)
     top.plot(*((ref[0] - centre) @ axes.T), "ko", ms=5)
-    top.set_aspect("equal", adjustable="datalim")
+    xy = (ref - centre) @ axes.T  # the view holds the reference path; a path far off leaves it
+    span = max(np.ptp(xy, 0).max(), 0.05)
+    top.set_xlim(xy[:, 0].min() - span / 2, xy[:, 0].max() + span / 2)
+    top.set_ylim(xy[:, 1].min() - span / 2, xy[:, 1].max() + span / 2)
+    top.set_aspect("equal", adjustable="box")
     top.set_xlabel("m (main axis of motion)")
     top.set_ylabel("m (second axis)")
     top.set_title("seen from above" + (" (aligned to the truth)" if truth is not None else ""))
@@ -140,8 +144,9 @@ def plot(path, estimates, truth=None, title=""):
         ax = panels[0, 1]
         for label, err in errors.items():
             ax.plot(err * 100, lw=1.2, label=label)
+        ax.set_yscale("log")  # a method that fails shows beside one within millimetres
         ax.set_xlabel("frame")
-        ax.set_ylabel("position error after alignment (cm)")
+        ax.set_ylabel("position error after alignment (cm, log)")
         ax.set_title("error per frame (the ATE's terms)")
         ax.legend(fontsize=8)
     if title:
