@@ -13,16 +13,14 @@ method sees the pair as gave.evaluate does: resized so that the shorter side is 
 (128, the committed model's) and centre-cropped to a square, so that a pose here equals
 gave.evaluate's for the same pair, model and seed.
 
-The default method, o3d-fpfh+icp (needs open3d, the baselines extra), is the one measured
+The default method, gave+icp (the ICP needs open3d, the baselines extra), is the one measured
 best on the real sequences in ../shared/data (python -m gave.register sequence, every method,
-128x128, a 2-core AMD EPYC; results/register-realsense-tabletop/): RPE of consecutive frames
-(rotation RMSE, translation RMSE) and ATE RMSE. RealSense tabletop, 25 frames (every 2nd
-file): o3d-fpfh+icp 0.74 degrees, 0.42 cm, ATE 0.85 cm; gave+icp 0.72, 0.40, 0.89; gave 1.80,
-1.07, 6.28; sift 2.99, 1.72, 2.76; o3d-odometry diverges (80 degrees). TUM fr3 cabinet, 58
-keyframes: o3d-fpfh+icp 2.40 degrees, 6.29 cm, ATE 19.6 cm; sift 44.7, 84.3, 142; o3d-odometry
-28.0, 62.4, 211 (gave and gave+icp had not finished there when this was chosen: on 7-Scenes-
-trained weights GAVE gets 73.7% of these pairs within 5 degrees against FPFH's 98.2%,
-../shared/data/README.md). Without open3d, choose gave or sift.
+128x128, a 2-core AMD EPYC; results/register-*/): RPE of consecutive frames (rotation RMSE,
+translation RMSE) and ATE RMSE. RealSense tabletop, 25 frames (every 2nd file): gave+icp 0.72
+degrees, 0.40 cm, ATE 0.89 cm; o3d-fpfh+icp 0.74, 0.42, 0.85; gave 1.80, 1.07, 6.28; sift 2.99,
+1.72, 2.76; o3d-odometry diverges (80 degrees). TUM fr3 cabinet, 58 keyframes: gave+icp 2.07
+degrees, 4.53 cm, ATE 7.9 cm; o3d-fpfh+icp 2.40, 6.29, 19.6; gave 4.76, 10.0, 71.0; sift 44.7,
+84.3, 142; o3d-odometry 28.0, 62.4, 211. Without open3d, choose gave (or sift).
 
 The default checkpoint (DEFAULT_CHECKPOINT, package data in gave/weights/) is the committed
 GAVE trained at 128x128 on the first 70% of 7-Scenes RedKitchen (a byte copy of
@@ -59,7 +57,7 @@ from .run_folder import owned, require_writable
 from .sift import INLIER_M
 
 METHODS = ("gave", "gave+icp", "sift", "o3d-fpfh+icp", "o3d-odometry")
-DEFAULT_METHOD = "o3d-fpfh+icp"  # measured best: the module docstring
+DEFAULT_METHOD = "gave+icp"  # measured best: the module docstring
 DEFAULT_SIZE = 128
 DEFAULT_CHECKPOINT = "gave_7scenes_128px_fp16.pt"  # in gave/weights/
 # A scene whose median depth lies outside this range is a wrong depth scale, not a scene.
@@ -413,8 +411,7 @@ def run_sequence(folder, methods, out, dataset="auto", spacing=1, checkpoint=Non
         metrics[method]["wall_s"] = time.perf_counter() - start
     info = {"folder": folder, "frames": len(frames), "spacing": spacing, "size": size, "seed": seed,
             "checkpoint": checkpoint or (DEFAULT_CHECKPOINT if any(m.startswith("gave") for m in methods) else None),
-            "ground_truth": truth is not None, "methods": metrics}
-    info["methods"] = {m: metrics[m] for m in methods}
+            "ground_truth": truth is not None, "methods": {m: metrics[m] for m in methods}}
     _write_json(os.path.join(out, "metrics.json"), info)
     md = table(info["methods"])
     with open(os.path.join(out, "metrics.md"), "w", encoding="utf-8") as f:
