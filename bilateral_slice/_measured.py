@@ -28,10 +28,16 @@ class MeasuredPath(NamedTuple):
 
 
 PATHS = (
-    MeasuredPath("bilateral_slice_apply", "native", "cuda", "4ecdd42", "NVIDIA H100 80GB HBM3",
-                 "CUDA tests: 219 passed, 22 failed (all in tests/test_nonfinite.py: non-finite values); op table "
-                 "bench/results/NVIDIA-H100-80GB-HBM3/op_cuda.md (its rows from c416dfb)"),
-    MeasuredPath("bilagrid_slice", "native", "cuda", None, None, "not measured (new)"),
+    MeasuredPath("bilateral_slice_apply", "native", "cuda", "fb006e6", "NVIDIA H200",
+                 "CUDA tests: every one of the op's passed (non-finite values included; 343 passed, 1 failed: a "
+                 "renderer test's tolerance, tests_cuda.md); op table bench/results/NVIDIA-H200/op_cuda.md, "
+                 "forward+backward 0.86-1.30x 4ecdd42's time in the same run"),
+    MeasuredPath("bilagrid_slice", "native", "cuda", "fb006e6", "NVIDIA H200",
+                 "CUDA tests: tests/test_bilagrid_cuda.py 40 passed; bench/results/NVIDIA-H200/bilagrid_cuda.md: "
+                 "the same gradient bits every pass, forward+backward 1.0-8.9x lib_bilagrid's formula at 0.14-0.27 "
+                 "of its peak memory; against fused-bilagrid (whose gradients are not deterministic) 2.0-8.5x "
+                 "slower on 10 of 12 rows, 1.2-2x faster with explicit xy on the 8x8x4 grid at 1440x1080 and "
+                 "4000x3000"),
 )
 
 _warned = set()

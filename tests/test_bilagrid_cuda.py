@@ -168,11 +168,11 @@ def test_cuda_native_bilagrid_opcheck(explicit):
                           test_utils=("test_schema", "test_faketensor"))
 
 
-def test_cuda_auto_keeps_the_measured_paths_until_a_card_measures_bilagrid():
-    # bilateral_slice/_measured.py: the native CUDA kernels of bilagrid are taken only when
-    # asked for; "auto" runs Warp or the reference on CUDA tensors.
+def test_cuda_auto_takes_the_native_kernels_a_card_has_measured():
+    # bilateral_slice/_measured.py lists bilagrid's native CUDA kernels as measured (fb006e6,
+    # H200): "auto" takes them on CUDA tensors, with the reference's results.
     assert resolve_backend("auto", "cuda", torch.float32, unavailable=bilagrid_unavailable_reason,
-                           op="bilagrid_slice") != "native"
+                           op="bilagrid_slice") == "native"
     grids, rgb, _, index, _ = _inputs(CASES["centres-one-grid"], torch.float32)
     got = bg.bilagrid_slice(grids, rgb, index, None, 7, 9, backend="auto")
     torch.testing.assert_close(got, bg.bilagrid_slice(grids, rgb, index, None, 7, 9, backend="reference"))

@@ -27,7 +27,16 @@ def fresh_warnings(monkeypatch):
     monkeypatch.delenv(_backends.ENV_BACKEND, raising=False)
 
 
-def test_auto_passes_over_an_unmeasured_cuda_path_and_warns_once(fresh_warnings):
+@pytest.fixture
+def unmeasured_bilagrid(monkeypatch):
+    """The table as it stands before a card measures bilagrid's native CUDA kernels (every
+    listed path is measured now: the rule is tested on this one)."""
+    paths = tuple(p for p in _measured.PATHS if p.op != "bilagrid_slice")
+    monkeypatch.setattr(_measured, "PATHS", paths + (
+        _measured.MeasuredPath("bilagrid_slice", "native", "cuda", None, None, "not measured (new)"),))
+
+
+def test_auto_passes_over_an_unmeasured_cuda_path_and_warns_once(fresh_warnings, unmeasured_bilagrid):
     with pytest.warns(UserWarning, match="bilagrid_slice's native CUDA kernels are not measured"):
         got = _backends.resolve_backend("auto", "cuda", torch.float32, unavailable=_everything_runs,
                                         op="bilagrid_slice")
@@ -38,7 +47,7 @@ def test_auto_passes_over_an_unmeasured_cuda_path_and_warns_once(fresh_warnings)
                                          op="bilagrid_slice") == "warp"
 
 
-def test_a_path_asked_for_by_name_runs_unmeasured(fresh_warnings, monkeypatch):
+def test_a_path_asked_for_by_name_runs_unmeasured(fresh_warnings, unmeasured_bilagrid, monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert _backends.resolve_backend("native", "cuda", torch.float32, unavailable=_everything_runs,
@@ -52,11 +61,13 @@ def test_measured_and_unlisted_paths_are_auto_s_choice(fresh_warnings):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert _backends.resolve_backend("auto", "cuda", torch.float32, unavailable=_everything_runs) == "native"
+        assert _backends.resolve_backend("auto", "cuda", torch.float32, unavailable=_everything_runs,
+                                         op="bilagrid_slice") == "native"
         assert _backends.resolve_backend("auto", "cpu", torch.float32, unavailable=_everything_runs,
                                          op="bilagrid_slice") == "native"
 
 
-def test_auto_falls_to_the_reference_without_warp(fresh_warnings):
+def test_auto_falls_to_the_reference_without_warp(fresh_warnings, unmeasured_bilagrid):
     def no_warp(backend, device, dtype=None):
         return "not installed" if backend == "warp" else None
 

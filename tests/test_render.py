@@ -217,5 +217,7 @@ def test_the_renderer_on_cuda_syncs_nothing_and_equals_the_cpu():
     finally:
         torch.cuda.set_sync_debug_mode(0)
     assert torch.equal(got[1].cpu(), want[1])
+    # index_add adds with atomics on a GPU, in no fixed order: float32 rounding of the sums
+    # (an H200 differed by 1.5e-5, 4.9e-5 relative), measured against each tensor's scale.
     for a, b in zip(got[:1] + got[2:], want[:1] + want[2:]):
-        torch.testing.assert_close(a.cpu(), b, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(a.cpu(), b, rtol=1e-4, atol=1e-4 * float(b.abs().max()))
