@@ -119,8 +119,8 @@ if wants tests; then
 fi
 
 if wants identity; then
-  BENCH_COMMIT=$COMMIT run_step identity_this 120 python -m bench identity --device cuda --out "$out/identity_this.json"
-  (cd "$carry/op-baseline" && BENCH_COMMIT=$OP_BASELINE PYTHONPATH="$clone" run_step identity_baseline 120 \
+  BENCH_COMMIT=$COMMIT run_step identity_this 270 python -m bench identity --device cuda --out "$out/identity_this.json"
+  (cd "$carry/op-baseline" && BENCH_COMMIT=$OP_BASELINE PYTHONPATH="$clone" run_step identity_baseline 270 \
     python -m bench identity --device cuda --out "$out/identity_baseline.json")
   if [ $dry = 0 ]; then
     python -m bench identity --compare "$out/identity_baseline.json" "$out/identity_this.json" \
