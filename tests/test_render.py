@@ -191,15 +191,30 @@ def test_the_renderer_is_one_graph_under_torch_compile():
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason=NO_CUDA)
 def test_the_renderer_on_cuda_syncs_nothing_and_equals_the_cpu():
-    points, values, K_, grads = _render_inputs(2, 2000, 48, 40, 3, torch.float32, False, 0)
-    want = _forward_backward(render_points, points, values, K_, 48, 40, grads)
+    """Projections an odd number of eighths of a pixel from pixel edges: the squared
+    distances to pixel centres, (a^2 + b^2) / 64 with a, b odd, stay 1/32 from radius^2 = 4,
+    so the devices' rounding of the projection moves no fragment across the radius."""
+    g = torch.Generator().manual_seed(0)
+    B, N, H, W, f = 2, 2000, 48, 40, 16.0
+    u = torch.randint(-3, W + 3, (B, N), generator=g) + (2 * torch.randint(0, 4, (B, N), generator=g) + 1) / 8
+    v = torch.randint(-3, H + 3, (B, N), generator=g) + (2 * torch.randint(0, 4, (B, N), generator=g) + 1) / 8
+    z = torch.rand(B, N, generator=g) * 3 + 0.5
+    points = torch.stack([(u - W / 2) * z / f, (v - H / 2) * z / f, z], -1)
+    values = torch.randn(B, N, 3, generator=g)
+    K_ = torch.tensor([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]]).expand(B, 3, 3)
+    grads = [torch.randn(B, n, H, W, generator=g) for n in (3, 1)]
+    want = _forward_backward(render_points, points, values, K_, H, W, grads)
     cuda = [t.cuda() for t in (points, values, K_)]
+    cuda_grads = [t.cuda() for t in grads]
     torch.cuda.synchronize()
     torch.cuda.set_sync_debug_mode("error")
     try:
-        got = _forward_backward(render_points, *cuda, 48, 40, [g.cuda() for g in grads])
+        got = _forward_backward(render_points, *cuda, H, W, cuda_grads)
     finally:
         torch.cuda.set_sync_debug_mode(0)
     assert torch.equal(got[1].cpu(), want[1])
-    for a, b in zip(got[:1] + got[2:], want[:1] + want[2:]):
-        torch.testing.assert_close(a.cpu(), b, rtol=1e-5, atol=1e-5)
+    for name, a, b in zip(("image", "depth", "points' gradient", "values' gradient"), got[:1] + got[2:],
+                          want[:1] + want[2:]):
+        # CUDA's index_add sums a pixel's fragments in another order.
+        torch.testing.assert_close(a.cpu(), b, rtol=0, atol=1e-5 * max(b.abs().max().item(), 1.0),
+                                   msg=lambda m: f"{name}: {m}")

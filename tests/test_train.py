@@ -16,6 +16,7 @@ from gave import checkpoint as ckpt_mod
 from gave.checkpoint import LAST, load_checkpoint, save_atomic
 from gave.config import ConfigError, DataConfig, TrainConfig, add_arguments, from_args
 from gave.train import train
+from tests.conftest import NO_CUDA
 
 DATA = DataConfig(dataset="synthetic", size=32, scenes=2, pairs_per_scene=4)
 TINY = dict(data=DATA, batch_size=2, device="cpu", log_every=1, checkpoint_every=2)
@@ -334,7 +335,7 @@ def test_training_steps_from_the_same_seed_give_the_same_losses_and_weights():
 
 
 @pytest.mark.cuda
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device visible (CI has no GPU)")
+@pytest.mark.skipif(not torch.cuda.is_available(), reason=NO_CUDA)
 def test_fused_adam_on_cuda_follows_the_default_implementation():
     config, model, _ = _tiny_model_and_batch()
     assert train_mod.make_optimiser(model.cuda(), config, "cuda").param_groups[0]["fused"] is True
