@@ -23,7 +23,7 @@ import shutil
 
 import torch
 
-from .config import ConfigError, TrainConfig, check_device, train_config_from_dict
+from .config import ConfigError, TrainConfig, pick_device, train_config_from_dict  # noqa: F401 (pick_device: re-exported)
 from .encoder import GAVEEncoder
 from .errors import UserError, first_line
 from .models import build_encoder
@@ -43,27 +43,6 @@ class CheckpointError(UserError, ValueError):
 
 class NotTrainFormat(CheckpointError):
     """A file that is not in gave.train's format at all (it may be a released one)."""
-
-
-def pick_device(name, local_rank=0):
-    """torch.device for "auto" (CUDA when visible), "cpu", "cuda" (this process's GPU under
-    torchrun) or "cuda:N"; another name, or CUDA where none is visible, is a ConfigError."""
-    problem = check_device(name)
-    if problem:
-        raise ConfigError(f"--device: {problem}")
-    given = name
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        name = f"cuda:{local_rank}"
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"--device {given}: no CUDA device is visible (torch {torch.__version__}, "
-                          f"CUDA {torch.version.cuda or 'not built'})")
-    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
-        raise ConfigError(f"--device {given}: torch sees {torch.cuda.device_count()} CUDA devices (cuda:0 to "
-                          f"cuda:{torch.cuda.device_count() - 1})")
-    return device
 
 
 def build_model(config: TrainConfig):

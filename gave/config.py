@@ -11,6 +11,8 @@ import re
 from dataclasses import dataclass, field, fields
 from typing import Optional
 
+import torch
+
 from bilateral_slice import BACKENDS
 
 from .encoder import FUSIONS
@@ -82,6 +84,27 @@ def dataset_splits(dataset):
 def check_device(name):
     """None for auto, cpu, cuda or cuda:N, else what is wrong."""
     return None if re.fullmatch(r"auto|cpu|cuda(:[0-9]+)?", name) else f"expected auto, cpu, cuda or cuda:N, got {name!r}"
+
+
+def pick_device(name, local_rank=0):
+    """torch.device for "auto" (CUDA when visible), "cpu", "cuda" (this process's GPU under
+    torchrun) or "cuda:N"; another name, or CUDA where none is visible, is a ConfigError."""
+    problem = check_device(name)
+    if problem:
+        raise ConfigError(f"--device: {problem}")
+    given = name
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        name = f"cuda:{local_rank}"
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"--device {given}: no CUDA device is visible (torch {torch.__version__}, "
+                          f"CUDA {torch.version.cuda or 'not built'})")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ConfigError(f"--device {given}: torch sees {torch.cuda.device_count()} CUDA devices (cuda:0 to "
+                          f"cuda:{torch.cuda.device_count() - 1})")
+    return device
 
 
 @dataclass
@@ -328,8 +351,6 @@ def device_flag(text):
     problem = check_device(text)
     if problem:
         raise argparse.ArgumentTypeError(problem)
-    from .checkpoint import pick_device  # imported here: gave.checkpoint imports this module
-
     try:
         pick_device(text)
     except ConfigError as e:  # argparse names the flag itself
