@@ -1,5 +1,6 @@
 """The small functions of lib_bilagrid that its 3-D and 4-D grids share (bilateral_slice.bilagrid
-re-exports them): the BT.601 guide, the affine colour transform, the total variation."""
+re-exports them): the BT.601 guide, the affine colour transform, the total variation, and the
+grid modules' size check."""
 
 import math
 
@@ -30,3 +31,14 @@ def total_variation_loss(x):
         count = max(float(math.prod(d.shape[1:])), 1.0)
         tv = tv + d.square().sum() / count
     return tv / x.shape[0]
+
+
+def identity_grids(num, grid_X, grid_Y, grid_W):
+    """(num, 12, grid_W, grid_Y, grid_X) identity affine grids, contiguous: what both
+    BilateralGrid modules (lib_bilagrid's and fused-bilagrid's) start from. Sizes are checked
+    here, a ValueError naming the one that is not a positive int."""
+    for name, value in (("num", num), ("grid_X", grid_X), ("grid_Y", grid_Y), ("grid_W", grid_W)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"BilateralGrid: {name} must be a positive int, got {value!r}")
+    identity = torch.eye(4)[:3].reshape(1, 12, 1, 1, 1)
+    return identity.expand(num, 12, grid_W, grid_Y, grid_X).contiguous()

@@ -21,7 +21,7 @@ from torch import nn
 from . import _bilagrid_ops as ops
 from ._backends import bilagrid_unavailable_reason, resolve_backend
 from ._bilagrid4d import BilateralGridCP4D, slice4d
-from ._bilagrid_common import color_affine_transform, rgb2gray, total_variation_loss
+from ._bilagrid_common import color_affine_transform, identity_grids, rgb2gray, total_variation_loss
 from ._bilagrid_reference import GRAY, bilagrid_slice_reference, coefficients, pixel_centres
 
 __all__ = ["BilateralGrid", "BilateralGridCP4D", "bilagrid_slice", "bilateral_grid_tv_loss", "color_affine_transform",
@@ -162,13 +162,8 @@ class BilateralGrid(nn.Module):
 
     def __init__(self, num, grid_X=16, grid_Y=16, grid_W=8):
         super().__init__()
-        for name, value in (("num", num), ("grid_X", grid_X), ("grid_Y", grid_Y), ("grid_W", grid_W)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"BilateralGrid: {name} must be a positive int, got {value!r}")
+        self.grids = nn.Parameter(identity_grids(num, grid_X, grid_Y, grid_W))
         self.grid_width, self.grid_height, self.grid_guidance = grid_X, grid_Y, grid_W
-        identity = torch.tensor([1.0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 1.0, 0])
-        grid = identity.view(1, 12, 1, 1, 1).expand(num, 12, grid_W, grid_Y, grid_X)
-        self.grids = nn.Parameter(grid.contiguous())
         self.register_buffer("rgb2gray_weight", torch.tensor([list(GRAY)]))
 
     def rgb2gray(self, rgb):

@@ -13,6 +13,7 @@ colours. Where it differs from fused-bilagrid: docs/bilagrid.md, "Three conventi
 import torch
 from torch import nn
 
+from ._bilagrid_common import identity_grids
 from ._bilagrid_common import total_variation_loss as _total_variation_loss
 from .bilagrid import bilagrid_slice, color_correct
 from .bilagrid import slice as _slice
@@ -108,12 +109,8 @@ class BilateralGrid(nn.Module):
 
     def __init__(self, num, grid_X=16, grid_Y=16, grid_W=8):
         super().__init__()
-        for name, value in (("num", num), ("grid_X", grid_X), ("grid_Y", grid_Y), ("grid_W", grid_W)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"BilateralGrid: {name} must be a positive int, got {value!r}")
+        self.grids = nn.Parameter(identity_grids(num, grid_X, grid_Y, grid_W))
         self.grid_width, self.grid_height, self.grid_guidance = grid_X, grid_Y, grid_W
-        identity = torch.eye(4)[:3].reshape(1, 12, 1, 1, 1)
-        self.grids = nn.Parameter(identity.expand(num, 12, grid_W, grid_Y, grid_X).contiguous())
 
     def tv_loss(self):
         return total_variation_loss(self.grids)
