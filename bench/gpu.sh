@@ -2,7 +2,7 @@
 # Everything that waits for a card, in one run on a CUDA machine, most valuable first. Each
 # step writes its results under --out as soon as they exist, so a run cut short keeps what it
 # had; a step that fails is noted in gpu_run.md and the next one runs.
-#   bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,op,bilagrid,evaluate,train] [--carry DIR]
+#   bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,op,bilagrid,evaluate,register,train] [--carry DIR]
 #        [--archive FILE.tar.gz] [--resume] [--dry-run]
 # --archive: after every step, the whole --out folder as one archive (where only a few files
 #   may come back from the machine).
@@ -20,13 +20,14 @@
 #   bilagrid  bench bilagrid --device cuda (native CUDA, Warp, lib_bilagrid's formula and
 #             fused-bilagrid): bilagrid_cuda.md
 #   evaluate  bench evaluate against the evaluate baseline's gave: evaluate_cuda.md
+#   register  bench register --methods gave on the carried frames (pairs/s): register_cuda.md
 #   train     bench train (--curve-steps 300, --profile) against the train baseline's gave:
 #             train_cuda.md, train_cuda_loss.png, train_cuda_profile.md
 set -uo pipefail
 cd "$(dirname "$0")/.."
 clone=$(pwd)
-out="" carry=.device_carry steps=build,tests,identity,op,bilagrid,evaluate,train dry=0 archive="" resume=0
-usage="usage: bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,op,bilagrid,evaluate,train] [--carry DIR] [--archive FILE] [--resume] [--dry-run]"
+out="" carry=.device_carry steps=build,tests,identity,op,bilagrid,evaluate,register,train dry=0 archive="" resume=0
+usage="usage: bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,op,bilagrid,evaluate,register,train] [--carry DIR] [--archive FILE] [--resume] [--dry-run]"
 while [ $# -gt 0 ]; do
   [ "$1" = --dry-run ] && { dry=1; shift; continue; }
   [ "$1" = --resume ] && { resume=1; shift; continue; }
@@ -41,7 +42,7 @@ while [ $# -gt 0 ]; do
   shift 2
 done
 for s in ${steps//,/ }; do
-  case "$s" in build|tests|identity|op|bilagrid|evaluate|train) ;; *) echo "gpu.sh: --steps: unknown step $s" >&2; exit 2 ;; esac
+  case "$s" in build|tests|identity|op|bilagrid|evaluate|register|train) ;; *) echo "gpu.sh: --steps: unknown step $s" >&2; exit 2 ;; esac
 done
 [ -f "$carry/manifest.sh" ] || { echo "gpu.sh: no $carry/manifest.sh: run bash bench/gpu_prepare.sh first" >&2; exit 2; }
 source "$carry/manifest.sh"
@@ -155,6 +156,12 @@ if wants evaluate; then
   BENCH_COMMIT=$COMMIT run_step evaluate 150 python -m bench evaluate --device cuda --root "$frames" \
     "${baseline_args[@]}" --out "$out"
   finished evaluate
+fi
+
+if wants register; then
+  BENCH_COMMIT=$COMMIT run_step register 150 python -m bench register --device cuda --root "$frames" --methods gave --repeat 30 \
+    --out "$out"
+  finished register
 fi
 
 if wants train; then
