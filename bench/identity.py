@@ -3,12 +3,15 @@ forward's output and of the three gradients of one forward+backward, for every o
 configuration of the device, GAVE's own shapes (64x64 and 128x128 training and
 evaluation batches), every dtype the native backend takes on the device, with and
 without the offset column. One build writes its digests (--out); a second run with
---compare OLD.json NEW.json lists every case whose bits differ.
+--compare OLD.json NEW.json lists every case whose bits differ. Both digests must come from
+this one file (its digest is a tree of SHA-256s, not a plain one).
 
 Another build runs under this benchmark from its own folder (its bilateral_slice first
 on the path, this clone's bench after it), as bench evaluate does for another gave."""
 
 import hashlib
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 
 import torch
@@ -39,9 +42,16 @@ def cases(device_type):
                 yield f"{name} offset={int(offset)} {str(dtype).removeprefix('torch.')}", variant, dtype
 
 
+# A tensor's SHA-256 is taken chunk by chunk on every core, then of the chunks' digests in
+# order (one thread hashed a card's camera-sized gradients at about 1 GB/s: minutes a build).
+CHUNK_BYTES = 64 << 20
+_pool = ThreadPoolExecutor(max_workers=os.cpu_count() or 1)
+
+
 def _digest(t):
-    t = t.detach().contiguous().cpu()
-    return hashlib.sha256(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"").hexdigest()
+    data = memoryview(t.detach().contiguous().cpu().view(torch.uint8).numpy().reshape(-1))
+    chunks = [data[i:i + CHUNK_BYTES] for i in range(0, len(data), CHUNK_BYTES)]
+    return hashlib.sha256(b"".join(_pool.map(lambda c: hashlib.sha256(c).digest(), chunks))).hexdigest()
 
 
 def digests(device, progress=print):

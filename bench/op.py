@@ -17,13 +17,16 @@ POOL = 3  # input sets rotated through, so that caches do not flatter
 
 
 def make_inputs(cfg, device, dtype, seed):
-    g = torch.Generator().manual_seed(seed)
-    grid = torch.randn(cfg.B, cfg.Cg, cfg.GD, cfg.GH, cfg.GW, generator=g, dtype=dtype)
-    guide = torch.rand(cfg.B, cfg.H, cfg.W, generator=g, dtype=dtype)
-    inp = torch.randn(cfg.B, cfg.Cin, cfg.H, cfg.W, generator=g, dtype=dtype)
-    gout = torch.randn(cfg.B, cfg.Cout, cfg.H, cfg.W, generator=g, dtype=dtype)
-    leaves = [t.to(device).requires_grad_() for t in (grid, guide, inp)]
-    return leaves, gout.to(device)
+    """(grid, guide, input) leaves and an output gradient, drawn on the device itself by its
+    own generator (a card's camera-sized inputs took seconds each from the CPU's): the same
+    seed gives the same bits under one torch build, which is what bench identity compares."""
+    g = torch.Generator(device=device).manual_seed(seed)
+    draw = dict(generator=g, dtype=dtype, device=device)
+    grid = torch.randn(cfg.B, cfg.Cg, cfg.GD, cfg.GH, cfg.GW, **draw)
+    guide = torch.rand(cfg.B, cfg.H, cfg.W, **draw)
+    inp = torch.randn(cfg.B, cfg.Cin, cfg.H, cfg.W, **draw)
+    gout = torch.randn(cfg.B, cfg.Cout, cfg.H, cfg.W, **draw)
+    return [t.requires_grad_() for t in (grid, guide, inp)], gout
 
 
 @dataclass
