@@ -28,10 +28,11 @@ class MeasuredPath(NamedTuple):
 
 
 PATHS = (
-    MeasuredPath("bilateral_slice_apply", "native", "cuda", "fb006e6", "NVIDIA H200",
-                 "CUDA tests: every one of the op's passed (non-finite values included; 343 passed, 1 failed: a "
-                 "renderer test's tolerance, tests_cuda.md); op table bench/results/NVIDIA-H200/op_cuda.md, "
-                 "forward+backward 0.86-1.30x 4ecdd42's time in the same run"),
+    MeasuredPath("bilateral_slice_apply", "native", "cuda", "2c7bc5d", "NVIDIA H200",
+                 "CUDA tests at 2c7bc5d: 344 passed, none failed (tests_cuda.md); identity_cuda.md: against 4ecdd42 "
+                 "the forward and the grid gradient the same bits in all 64 cases, the guide and input gradients "
+                 "not (backward_pixels' new sums, #50); op table bench/results/NVIDIA-H200/op_cuda.md (fb006e6, the "
+                 "kernels unchanged since), forward+backward 0.86-1.30x 4ecdd42's time in the same run"),
     MeasuredPath("bilagrid_slice", "native", "cuda", "fb006e6", "NVIDIA H200",
                  "CUDA tests: tests/test_bilagrid_cuda.py 40 passed; bench/results/NVIDIA-H200/bilagrid_cuda.md: "
                  "the same gradient bits every pass, forward+backward 1.0-8.9x lib_bilagrid's formula at 0.14-0.27 "
