@@ -10,7 +10,7 @@ import torch
 from bilateral_slice import available_backends, bilateral_slice_apply
 from bilateral_slice.reference import bilateral_slice_apply_reference
 
-from . import configs
+from . import configs, counts
 from .measure import cpu_peaks_in_subprocess, median_ms, peak_memory
 
 POOL = 3  # input sets rotated through, so that caches do not flatter
@@ -114,25 +114,6 @@ def _compiled_reference():
     return run
 
 
-def bytes_moved(cfg, elem):
-    """Fewest bytes each pass must move: every input read once, every output written once."""
-    grid = cfg.B * cfg.Cg * cfg.GD * cfg.GH * cfg.GW
-    pix = cfg.B * cfg.H * cfg.W
-    fwd = grid + pix + pix * cfg.Cin + pix * cfg.Cout
-    bwd = 2 * grid + 2 * pix + 2 * pix * cfg.Cin + pix * cfg.Cout
-    return fwd * elem, bwd * elem
-
-
-def flops(cfg):
-    """Arithmetic of the fused formulation: 8-tap blends and the per-pixel products."""
-    pix = cfg.B * cfg.H * cfg.W
-    blend = 16 * cfg.Cg  # 8 taps, multiply and add
-    apply = 2 * cfg.Cout * (cfg.Cin // cfg.groups)
-    fwd = pix * (blend + apply)
-    bwd = pix * (2 * blend + 4 * apply + 9 * cfg.Cg)  # coef and its derivative; grid gather
-    return fwd, bwd
-
-
 def run_config(cfg, device, dtype=torch.float32, compile_reference=False, warmup=3, repeat=10,
                progress=None, memory=True, backends=None):
     inputs = [make_inputs(cfg, device, dtype, seed) for seed in range(POOL)]
@@ -205,10 +186,10 @@ def run_config(cfg, device, dtype=torch.float32, compile_reference=False, warmup
         r["extra_vs_reference"] = (r["extra_bytes"] / ref["extra_bytes"]
                                    if ref and ref["extra_bytes"] and r["extra_bytes"] is not None
                                    else None)
-    fwd_b, bwd_b = bytes_moved(cfg, elem)
+    count = counts.op(cfg, elem)
     for r in rows:
-        r["forward_gbps"] = fwd_b / r["forward_ms"] / 1e6
-        r["backward_gbps"] = bwd_b / r["backward_ms"] / 1e6
+        r["forward_gbps"] = count["forward_bytes"] / r["forward_ms"] / 1e6
+        r["backward_gbps"] = count["backward_bytes"] / r["backward_ms"] / 1e6
     return rows + failed
 
 
@@ -231,8 +212,8 @@ def measure_ceilings(device):
 
 
 def floors(cfg, ceilings, dtype=torch.float32):
-    elem = torch.empty((), dtype=dtype).element_size()
-    (fb, bb), (ff, bf) = bytes_moved(cfg, elem), flops(cfg)
+    c = counts.op(cfg, torch.empty((), dtype=dtype).element_size())
+    fb, bb, ff, bf = c["forward_bytes"], c["backward_bytes"], c["forward_flops"], c["backward_flops"]
     return {
         "forward_bytes": fb, "backward_bytes": bb, "forward_flops": ff, "backward_flops": bf,
         "forward_floor_ms": max(fb / ceilings["copy_gbps"] / 1e6, ff / ceilings["fp32_tflops"] / 1e9),
