@@ -1,5 +1,6 @@
 """python -m bench op | encoder | sweep | evaluate | train [--device cpu|cuda] ...   (see bench/README.md)
 
+  floors    this machine's fp32 GEMM rate, copy bandwidth and fma rate: bench op's and bilagrid's floors
   op        the op, every backend side by side (--configs llt,hdrnet,llt-camera)
   encoder   the GAVE encoder, fused against materialised slicing
   sweep     n_grid x n_group at op and encoder level, with plots (--quick)
@@ -117,6 +118,9 @@ def _parser():
                     help="also time torch.compile of the reference")
     op.add_argument("--backends", type=_backends, default=None,
                     help="comma-separated peers to time (default: every one available)")
+    op.add_argument("--measure-floors", action="store_true",
+                    help="measure this machine's floors in this run (python -m bench floors' defaults) "
+                         "rather than read floors_<device>.json from --out")
     op.add_argument("--baseline", default=None, metavar="JSON",
                     help="an op_<device>.json of another build on this machine, shown beside this run")
     op.add_argument("--baseline-label", default="baseline",
@@ -124,6 +128,16 @@ def _parser():
     op.add_argument("--warmup", type=whole_number(0), default=3)
     op.add_argument("--repeat", type=whole_number(1), default=10)
     op.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
+    fl = sub.add_parser("floors", help="this machine's fp32 GEMM rate, copy bandwidth and fma rate")
+    fl.add_argument("--device", type=_device, default="cpu")
+    fl.add_argument("--gemm-n", type=whole_number(1), default=None,
+                    help="matrix size (default: bench/floors.py's PLAN)")
+    fl.add_argument("--copy-mib", type=whole_number(1), default=None, help="MiB copied (default: the PLAN's)")
+    fl.add_argument("--fma-iters", type=whole_number(1), default=None,
+                    help="rounds of the CPU's fma loop, or each CUDA element's chain (default: the PLAN's)")
+    fl.add_argument("--warmup", type=whole_number(0), default=3)
+    fl.add_argument("--repeat", type=whole_number(1), default=10)
+    fl.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
     enc = sub.add_parser("encoder", help="GAVE encoder forward+backward of both views: fused vs reference slicing")
     enc.add_argument("--device", type=_device, default="cpu")
     enc.add_argument("--batch", type=whole_number(1), default=None, help="default: 8 on CUDA, 2 on the CPU")
@@ -183,6 +197,9 @@ def _parser():
                                           "(and fused-bilagrid on CUDA)")
     bgp.add_argument("--device", type=_device, default="cpu")
     bgp.add_argument("--quick", action="store_true", help="the 600x600 image and N = 250 only")
+    bgp.add_argument("--measure-floors", action="store_true",
+                     help="measure this machine's floors in this run (python -m bench floors' defaults) "
+                          "rather than read floors_<device>.json from --out")
     bgp.add_argument("--warmup", type=whole_number(0), default=2)
     bgp.add_argument("--repeat", type=whole_number(1), default=5)
     bgp.add_argument("--out", default=None, help="results folder (default bench/results/<machine>)")
@@ -204,7 +221,7 @@ def _parser():
                      help="two digest files: write the table of what differs (to --markdown)")
     idn.add_argument("--labels", default="old,new", help="what to call OLD and NEW in the table")
     idn.add_argument("--markdown", default=None, metavar="MD", help="with --compare: where the table goes")
-    for writer in (op, enc, sw, ev, tr, bgp):
+    for writer in (op, fl, enc, sw, ev, tr, bgp):
         writer.add_argument("--replace", action="store_true",
                             help="replace the table in --out even where it holds rows (or other settings) this run "
                                  "does not measure")
@@ -242,23 +259,69 @@ def run_register(args):
     _write(args.out or os.path.join(RESULTS, system.machine_slug(info)), f"register_{device.type}", markdown, result)
 
 
-def run_bilagrid(args):
+def run_floors(args):
     import torch
 
-    from . import bilagrid, system
+    from . import floors, system
 
     device = torch.device(args.device)
     info = system.describe(device)
+    plan = {k: v for k, v in (("gemm_n", args.gemm_n), ("copy_mib", args.copy_mib), ("fma_iters", args.fma_iters))
+            if v is not None}
+    result = floors.measure(device, plan, args.warmup, args.repeat,
+                            progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True))
+    result["system"] = info
+    load = result["load_average_1min"]
+    markdown = "\n".join([f"# Floors of this machine ({device.type}): fp32 GEMM, copy bandwidth, fma rate", "",
+                          system.markdown_header(info), "",
+                          f"Medians of {args.repeat} calls after {args.warmup}. The load average (1 min) was "
+                          f"{load[0]:.1f} before and {load[1]:.1f} after, on {os.cpu_count()} cores: where it "
+                          "exceeds them, other processes shared the machine and the rates read low.", "",
+                          floors.markdown(result), ""])
+    print(markdown)
+    _write(args.out or os.path.join(RESULTS, system.machine_slug(info)), f"floors_{device.type}", markdown, result,
+           args.replace)
+
+
+def _floors_for(args, device, info, out):
+    """(floors, where they came from) for bench op's and bilagrid's x floor column: measured in this
+    run with --measure-floors, else the floors table of `out` where it is of this machine."""
+    from . import floors
+
+    if args.measure_floors:
+        found = floors.measure(device, progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True))
+        return dict(found, system=info), "this run (--measure-floors)"
+    return floors.load(out, device, info)
+
+
+def run_bilagrid(args):
+    import torch
+
+    from . import bilagrid, floors, system
+
+    device = torch.device(args.device)
+    info = system.describe(device)
+    out = args.out or os.path.join(RESULTS, system.machine_slug(info))
+    found, source = _floors_for(args, device, info, out)
     result = bilagrid.run(device, args.quick, args.warmup, args.repeat,
                           progress=lambda m: print(f"[bench] {m}", file=sys.stderr, flush=True))
-    result.update(system=info, warmup=args.warmup, repeat=args.repeat)
-    out = args.out or os.path.join(RESULTS, system.machine_slug(info))
+    work = {}
+    for r in result["rows"]:
+        row = bilagrid.Row(r["grid"], r["image"], r["xy"])
+        name = f"{row.grid} {row.image} xy {'None' if row.xy == 'centres' else 'explicit'}"
+        work[name] = floors.of(bilagrid.work(row), found) if found else bilagrid.work(row)
+        floors.annotate(r, work[name])
+    result.update(system=info, warmup=args.warmup, repeat=args.repeat,
+                  floors={"source": source, "table": found, "configs": work})
     stem = f"bilagrid_{device.type}"
     markdown = "\n".join([f"# bilateral_slice.bilagrid ({device.type}): 3DGS bilateral grids, one grid and one "
                            "image, float32", "", system.markdown_header(info), "",
                            f"Medians of {args.repeat} calls after {args.warmup}; peak: one forward+backward above "
                            "its inputs. vs formula: the formula's time (memory) over the row's; memory: the "
                            "row's over the formula's.", "", bilagrid.markdown(result), "",
+                           floors.note(found, source) + " The TV loss has no floor here.", "",
+                           "FLOP and byte counts (bench/counts.py) and floors of each row's call (the grid's and "
+                           "rgb's gradients):", "", floors.counts_markdown(work, "grid, image, xy"), "",
                            f"Plot: {stem}.png", ""])
     print(markdown)
     _write(out, stem, markdown, result, args.replace)
@@ -485,7 +548,7 @@ def run_encoder(args):
 def run_op(args):
     import torch
 
-    from . import configs, op, system
+    from . import configs, counts, floors, op, system
 
     device = torch.device(args.device)
     table = configs.configs_for(device.type)
@@ -503,7 +566,8 @@ def run_op(args):
                      f"available: {sorted(here)}")
     baseline = _read_baseline("bench op", args.baseline)
     info = system.describe(device)
-    ceilings = op.measure_ceilings(device)
+    out = args.out or os.path.join(RESULTS, system.machine_slug(info))
+    found, source = _floors_for(args, device, info, out)
     rows = []
     for name in names:
         cfg = table[name]
@@ -516,27 +580,22 @@ def run_op(args):
     if baseline:
         shown = op.with_baseline(rows, baseline["rows"], args.baseline_label)
         text += [op.baseline_note(baseline, args.baseline_label), ""]
-    text.append(op.markdown(shown, gpu=device.type == "cuda"))
+    work = {n: floors.of(counts.op(table[n]), found) if found else counts.op(table[n]) for n in names}
+    for r in shown:  # the baseline's rows too: the same work on the same machine
+        if "error" not in r:
+            floors.annotate(r, work.get(r["config"]))
+    text += [op.markdown(shown, gpu=device.type == "cuda"), "", floors.note(found, source), "",
+             "FLOP and byte counts (bench/counts.py) and floors of each configuration, float32:", "",
+             floors.counts_markdown(work)]
     if baseline:
         text += ["", op.baseline_markdown(rows, baseline["rows"], args.baseline_label)]
-    result = {"system": info, "configs": {n: vars(table[n]) for n in names}, "rows": rows}
+    result = {"system": info, "configs": {n: vars(table[n]) for n in names}, "rows": rows,
+              "floors": {"source": source, "table": found, "configs": work}}
     if baseline:
         result["baseline"] = {"label": args.baseline_label, "system": baseline.get("system"),
                               "rows": baseline["rows"]}
-    if ceilings:
-        result["ceilings"] = ceilings
-        result["floors"] = {n: op.floors(table[n], ceilings) for n in names}
-        text += ["", f"Measured ceilings: copy {ceilings['copy_gbps']:.0f} GB/s (read+write), "
-                 f"fp32 matmul {ceilings['fp32_tflops']:.1f} TFLOP/s.", "",
-                 "| config | fwd floor ms (memory / compute) | bwd floor ms (memory / compute) |",
-                 "|---|---|---|"]
-        for n in names:
-            f = result["floors"][n]
-            text.append(f"| {n} | {f['forward_memory_floor_ms']:.3f} / {f['forward_compute_floor_ms']:.3f}"
-                        f" | {f['backward_memory_floor_ms']:.3f} / {f['backward_compute_floor_ms']:.3f} |")
     markdown = "\n".join(text) + "\n"
     print(markdown)
-    out = args.out or os.path.join(RESULTS, system.machine_slug(info))
     _write(out, f"op_{device.type}", markdown, result, args.replace)
 
 
@@ -559,6 +618,8 @@ def main():
 def _run(args):
     if args.command == "op":
         run_op(args)
+    elif args.command == "floors":
+        run_floors(args)
     elif args.command == "encoder":
         run_encoder(args)
     elif args.command == "sweep":

@@ -19,6 +19,7 @@ from bilateral_slice import bilagrid as bg
 from bilateral_slice._backends import bilagrid_unavailable_reason
 from bilateral_slice._bilagrid_reference import pixel_centres
 
+from . import counts, floors
 from .measure import cpu_peaks_in_subprocess, median_ms, peak_memory
 
 GRIDS = {"16x16x8": (16, 16, 8), "8x8x4": (8, 8, 4)}  # grid_X, grid_Y, grid_W (the guide's bins)
@@ -32,6 +33,12 @@ class Row:
     grid: str
     image: str
     xy: str  # "centres" (ours: xy=None) or "explicit" (random coordinates in [0, 1])
+
+
+def work(row):
+    """The FLOP and byte counts of a row's call (bench/counts.py): its grid, image and xy."""
+    X, Y, L = GRIDS[row.grid]
+    return counts.bilagrid(*IMAGES[row.image], X, Y, L, explicit_xy=row.xy == "explicit")
 
 
 def rows(quick=False):
@@ -225,9 +232,9 @@ def _mib(v):
 
 
 def markdown(result):
-    lines = ["| grid | image | xy | peer | forward ms | backward ms | fwd+bwd ms | vs formula | peak MiB | vs formula "
-             "| same gradient bits (3 passes) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [f"| grid | image | xy | peer | forward ms | backward ms | fwd+bwd ms | vs formula | {floors.HEADER} "
+             "| peak MiB | vs formula | same gradient bits (3 passes) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     base = {(r["grid"], r["image"], r["xy"]): r for r in result["rows"] if r["peer"] == FORMULA}
     for r in result["rows"]:
         b = base[(r["grid"], r["image"], r["xy"])]
@@ -235,8 +242,8 @@ def markdown(result):
         mem = r["peak_bytes"] / b["peak_bytes"] if b["peak_bytes"] > 0 else float("nan")
         xy = "None (centres)" if r["xy"] == "centres" else "explicit"
         lines.append(f"| {r['grid']} | {r['image']} | {xy} | {r['peer']} | {r['forward_ms']:.2f} | "
-                     f"{r['backward_ms']:.2f} | {r['fwd_bwd_ms']:.2f} | {speed:.2f}x | {_mib(r['peak_bytes'])} | "
-                     f"{mem:.2f} | {_same(r)} |")
+                     f"{r['backward_ms']:.2f} | {r['fwd_bwd_ms']:.2f} | {speed:.2f}x | {floors.cell(r)} | "
+                     f"{_mib(r['peak_bytes'])} | {mem:.2f} | {_same(r)} |")
     lines += ["", "Total variation loss of N grids 16x16x8, forward+backward:", "",
               "| N | peer | fwd+bwd ms | peak MiB |", "|---|---|---|---|"]
     for r in result["tv"]:

@@ -2,7 +2,7 @@
 # Everything that waits for a card, in one run on a CUDA machine, most valuable first. Each
 # step writes its results under --out as soon as they exist, so a run cut short keeps what it
 # had; a step that fails is noted in gpu_run.md and the next one runs.
-#   bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,op,bilagrid,evaluate,register,train] [--carry DIR]
+#   bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,floors,op,bilagrid,evaluate,register,train] [--carry DIR]
 #        [--archive FILE.tar.gz] [--resume] [--dry-run]
 # --archive: after every step, the whole --out folder as one archive (where only a few files
 #   may come back from the machine).
@@ -16,6 +16,8 @@
 #             fused-bilagrid, in parallel
 #   tests     the CUDA tests with BILATERAL_SLICE_REQUIRE=native: tests_cuda.md
 #   identity  the native op's bits, baseline build against this one: identity_cuda.md
+#   floors    bench floors --device cuda (fp32 GEMM, copy, fma): floors_cuda.md, which the op
+#             and bilagrid tables below divide by (their x floor column)
 #   op        bench op --compile-reference with the baseline's rows and fused-bilagrid's: op_cuda.md
 #   bilagrid  bench bilagrid --device cuda (native CUDA, Warp, lib_bilagrid's formula and
 #             fused-bilagrid): bilagrid_cuda.md
@@ -26,8 +28,8 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 clone=$(pwd)
-out="" carry=.device_carry steps=build,tests,identity,op,bilagrid,evaluate,register,train dry=0 archive="" resume=0
-usage="usage: bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,op,bilagrid,evaluate,register,train] [--carry DIR] [--archive FILE] [--resume] [--dry-run]"
+out="" carry=.device_carry steps=build,tests,identity,floors,op,bilagrid,evaluate,register,train dry=0 archive="" resume=0
+usage="usage: bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,floors,op,bilagrid,evaluate,register,train] [--carry DIR] [--archive FILE] [--resume] [--dry-run]"
 while [ $# -gt 0 ]; do
   [ "$1" = --dry-run ] && { dry=1; shift; continue; }
   [ "$1" = --resume ] && { resume=1; shift; continue; }
@@ -42,7 +44,7 @@ while [ $# -gt 0 ]; do
   shift 2
 done
 for s in ${steps//,/ }; do
-  case "$s" in build|tests|identity|op|bilagrid|evaluate|register|train) ;; *) echo "gpu.sh: --steps: unknown step $s" >&2; exit 2 ;; esac
+  case "$s" in build|tests|identity|floors|op|bilagrid|evaluate|register|train) ;; *) echo "gpu.sh: --steps: unknown step $s" >&2; exit 2 ;; esac
 done
 [ -f "$carry/manifest.sh" ] || { echo "gpu.sh: no $carry/manifest.sh: run bash bench/gpu_prepare.sh first" >&2; exit 2; }
 source "$carry/manifest.sh"
@@ -129,6 +131,11 @@ if wants identity; then
     log identity "$(sed -n 5p "$out/identity_cuda.md")" "-"
   fi
   finished identity
+fi
+
+if wants floors; then
+  BENCH_COMMIT=$COMMIT run_step floors 120 python -m bench floors --device cuda --out "$out"
+  finished floors
 fi
 
 if wants op; then

@@ -10,7 +10,7 @@ import torch
 from bilateral_slice import available_backends, bilateral_slice_apply
 from bilateral_slice.reference import bilateral_slice_apply_reference
 
-from . import configs, counts
+from . import configs, counts, floors
 from .measure import cpu_peaks_in_subprocess, median_ms, peak_memory
 
 POOL = 3  # input sets rotated through, so that caches do not flatter
@@ -193,38 +193,6 @@ def run_config(cfg, device, dtype=torch.float32, compile_reference=False, warmup
     return rows + failed
 
 
-def measure_ceilings(device):
-    """Measured device-to-device copy bandwidth (GB/s, read+write) and fp32 matmul rate."""
-    if device.type != "cuda":
-        return {}
-    n = 1 << 28  # 1 GiB of float32
-    src = torch.randn(n, device=device)
-    dst = torch.empty_like(src)
-    copy_ms = median_ms(lambda: dst.copy_(src), device, warmup=3, repeat=20)
-    del src, dst
-    a = torch.randn(8192, 8192, device=device)
-    b = torch.randn(8192, 8192, device=device)
-    tf32 = torch.backends.cuda.matmul.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = False
-    mm_ms = median_ms(lambda: a @ b, device, warmup=3, repeat=10)
-    torch.backends.cuda.matmul.allow_tf32 = tf32
-    return {"copy_gbps": 2 * n * 4 / copy_ms / 1e6, "fp32_tflops": 2 * 8192**3 / mm_ms / 1e9}
-
-
-def floors(cfg, ceilings, dtype=torch.float32):
-    c = counts.op(cfg, torch.empty((), dtype=dtype).element_size())
-    fb, bb, ff, bf = c["forward_bytes"], c["backward_bytes"], c["forward_flops"], c["backward_flops"]
-    return {
-        "forward_bytes": fb, "backward_bytes": bb, "forward_flops": ff, "backward_flops": bf,
-        "forward_floor_ms": max(fb / ceilings["copy_gbps"] / 1e6, ff / ceilings["fp32_tflops"] / 1e9),
-        "backward_floor_ms": max(bb / ceilings["copy_gbps"] / 1e6, bf / ceilings["fp32_tflops"] / 1e9),
-        "forward_memory_floor_ms": fb / ceilings["copy_gbps"] / 1e6,
-        "forward_compute_floor_ms": ff / ceilings["fp32_tflops"] / 1e9,
-        "backward_memory_floor_ms": bb / ceilings["copy_gbps"] / 1e6,
-        "backward_compute_floor_ms": bf / ceilings["fp32_tflops"] / 1e9,
-    }
-
-
 def with_baseline(rows, baseline_rows, label):
     """This run's rows with another build's (same machine) after each config's own rows."""
     out = []
@@ -254,9 +222,9 @@ def baseline_markdown(rows, baseline_rows, label):
 
 
 def markdown(rows, gpu=False):
-    head = ("| config | backend | fwd ms | bwd ms | fwd+bwd ms | vs reference | "
+    head = (f"| config | backend | fwd ms | bwd ms | fwd+bwd ms | vs reference | {floors.HEADER} | "
             "extra peak MiB | extra vs reference | first call ms |")
-    sep = "|" + "---|" * 9
+    sep = "|" + "---|" * 10
     if gpu:
         head += " fwd GB/s | bwd GB/s |"
         sep += "---|---|"
@@ -266,7 +234,7 @@ def markdown(rows, gpu=False):
             lines.append(f"| {r['config']} | {r['backend']} | failed: {r['error']} |")
             continue
         line = (f"| {r['config']} | {r['backend']} | {r['forward_ms']:.2f} | {r['backward_ms']:.2f} | "
-                f"{r['fwd_bwd_ms']:.2f} | {_x(r['speedup_vs_reference'])} | "
+                f"{r['fwd_bwd_ms']:.2f} | {_x(r['speedup_vs_reference'])} | {floors.cell(r)} | "
                 f"{_mib(r['extra_bytes'])} | {_pct(r['extra_vs_reference'])} | "
                 f"{r['first_call_ms']:.0f} |")
         if gpu:

@@ -9,7 +9,7 @@ import os
 import sys
 
 # Top-level entries of a result that say how it was run (compared whole), and those that
-# are neither measurements nor settings.
+# are neither measurements nor settings ("ceilings": op tables from before floors_<device>).
 SETTINGS = ("configs", "plan", "checkpoint", "frames", "size", "model", "batch_size", "workers", "pairs")
 NOT_MEASURED = ("system", "baseline", "warmup", "repeat", "ceilings", "floors", "headline")
 

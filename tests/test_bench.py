@@ -121,7 +121,7 @@ def test_evaluate_benchmark_options_are_usage_errors(flag, value):
     assert proc.returncode == 2 and f"argument {flag}" in proc.stderr and "Traceback" not in proc.stderr
 
 
-@pytest.mark.parametrize("command", ["op", "bilagrid", "identity"])
+@pytest.mark.parametrize("command", ["op", "bilagrid", "identity", "floors"])
 @pytest.mark.parametrize("device", ["bogus", "auto"] + ([] if torch.cuda.is_available() else ["cuda"]))
 def test_benchmark_devices_are_usage_errors(command, device):
     import subprocess
@@ -241,7 +241,7 @@ def test_gpu_prepare_gathers_the_carry_and_the_dry_run_lists_every_step(tmp_path
                          timeout=120)
     assert dry.returncode == 0, dry.stderr
     run = (out / "gpu_run.md").read_text()
-    for step in ("build", "tests", "identity_this", "identity_baseline", "op_baseline", "op", "bilagrid",
+    for step in ("build", "tests", "identity_this", "identity_baseline", "floors", "op_baseline", "op", "bilagrid",
                  "evaluate_baseline", "evaluate", "train_baseline", "train"):
         assert f"| {step} | would run: " in run
     assert f"(in {carry / 'op-baseline'}) python -m bench identity --device cuda" in run

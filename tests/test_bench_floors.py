@@ -1,14 +1,19 @@
 """bench/counts.py's FLOP and byte counts against loops that compute the ops (checked against the
-reference's outputs and gradients) and count their own arithmetic."""
+reference's outputs and gradients) and count their own arithmetic; `python -m bench floors` on
+tiny sizes; bench op's and bench bilagrid's "x floor" column with a floors table and without."""
 
 import functools
+import json
 import math
 import operator
+import subprocess
+import sys
 
 import pytest
 import torch
 
-from bench import configs, counts
+from bench import bilagrid as bench_bilagrid
+from bench import configs, counts, floors
 from bilateral_slice import bilagrid as bg
 from bilateral_slice import bilateral_slice_apply
 
@@ -200,3 +205,82 @@ def test_bilagrid_counts_are_those_of_a_loop_that_computes_the_slice():
         assert c["forward_bytes"] == 8 * (grids.numel() + rgb.numel() + xy * 12 + out.numel())
         assert c["backward_bytes"] == 8 * (2 * grids.numel() + rgb.numel() + xy * 12 + gout.numel() + rgb.numel())
 
+
+TINY_FLOORS = ["--gemm-n", "64", "--copy-mib", "1", "--fma-iters", "1000", "--warmup", "0", "--repeat", "1"]
+
+
+def test_floors_command_writes_its_table(tmp_path):
+    subprocess.run([sys.executable, "-m", "bench", "floors", *TINY_FLOORS, "--out", str(tmp_path)], check=True,
+                   capture_output=True, text=True, timeout=300)
+    result = json.loads((tmp_path / "floors_cpu.json").read_text())
+    assert result["plan"] == {"gemm_n": 64, "copy_mib": 1, "fma_iters": 1000}
+    assert result["gemm"]["gflops"] > 0 and result["copy"]["gbps"] > 0
+    assert result["system"]["cpu_threads"] == torch.get_num_threads()
+    text = (tmp_path / "floors_cpu.md").read_text()
+    assert "| fp32 GEMM | torch.mm of 64 x 64 float32" in text and "| copy | dst.copy_(src) of 1 MiB" in text
+    assert "| fma |" in text and "floors_cpu" in (tmp_path / "system.txt").read_text()
+    found, source = floors.load(str(tmp_path), "cpu", result["system"])
+    assert found == result and source.endswith("floors_cpu.json")
+    other = dict(result["system"], cpu_threads=result["system"]["cpu_threads"] + 1)
+    found, why = floors.load(str(tmp_path), "cpu", other)
+    assert found is None and "another machine" in why and "cpu_threads" in why
+
+
+def _bench(argv):
+    from bench.__main__ import _parser, run_bilagrid, run_floors, run_op
+
+    args = _parser().parse_args(argv)
+    {"floors": run_floors, "op": run_op, "bilagrid": run_bilagrid}[args.command](args)
+
+
+def _floor_ms(count, table, p):
+    """max(FLOPs / GEMM rate, bytes / copy bandwidth) in ms, from the floors table's rates."""
+    return max(count[f"{p}_flops"] / (table["gemm"]["gflops"] * 1e6),
+               count[f"{p}_bytes"] / (table["copy"]["gbps"] * 1e6))
+
+
+def test_op_benchmark_times_each_row_against_the_floors_of_its_folder(tmp_path, monkeypatch):
+    tiny = configs.OpConfig("tiny", 1, 4, 4, 2, False, "llt", 2, 2, 2, 16, 16)
+    monkeypatch.setattr(configs, "configs_for", lambda device_type: {"tiny": tiny})
+    argv = ["op", "--warmup", "0", "--repeat", "1", "--backends", "reference"]
+    _bench(argv + ["--out", str(tmp_path / "none")])
+    text = (tmp_path / "none" / "op_cpu.md").read_text()
+    assert f"| {floors.HEADER} |" in text and "| 1.0x | - |" in text and "'-', no floors of this machine" in text
+    assert json.loads((tmp_path / "none" / "op_cpu.json").read_text())["rows"][0]["fwd_bwd_x_floor"] is None
+    _bench(["floors", *TINY_FLOORS, "--out", str(tmp_path / "with")])
+    _bench(argv + ["--out", str(tmp_path / "with")])
+    result = json.loads((tmp_path / "with" / "op_cpu.json").read_text())
+    row, table = result["rows"][0], result["floors"]["table"]
+    count = counts.op(tiny)
+    for p in ("forward", "backward"):
+        assert row[f"{p}_x_floor"] == pytest.approx(row[f"{p}_ms"] / _floor_ms(count, table, p))
+    both = _floor_ms(count, table, "forward") + _floor_ms(count, table, "backward")
+    assert row["fwd_bwd_x_floor"] == pytest.approx(row["fwd_bwd_ms"] / both)
+    text = (tmp_path / "with" / "op_cpu.md").read_text()
+    assert f"| 1.0x | {floors.cell(row)} |" in text and "Floors from " in text
+    # --measure-floors: measured in the run (here at tiny sizes), whatever the folder holds
+    monkeypatch.setitem(floors.PLAN, "cpu", {"gemm_n": 64, "copy_mib": 1, "fma_iters": 1000})
+    _bench(argv + ["--measure-floors", "--out", str(tmp_path / "none")])
+    result = json.loads((tmp_path / "none" / "op_cpu.json").read_text())
+    assert result["floors"]["source"] == "this run (--measure-floors)"
+    assert result["floors"]["table"]["plan"]["gemm_n"] == 64 and result["rows"][0]["fwd_bwd_x_floor"] > 0
+
+
+def test_bilagrid_benchmark_times_each_row_against_the_floors_of_its_folder(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_bilagrid, "IMAGES", {"12x8": (8, 12)})
+    monkeypatch.setattr(bench_bilagrid, "GRIDS", {"16x16x8": (16, 16, 8)})  # the TV loss's grid too
+    monkeypatch.setattr(bench_bilagrid, "TV_GRIDS", (2,))
+    # the peaks' child process would not see the tiny image; memory is not what is tested here
+    monkeypatch.setattr(bench_bilagrid, "cpu_peaks_in_subprocess", lambda jobs: [1] * len(jobs))
+    argv = ["bilagrid", "--warmup", "0", "--repeat", "1"]
+    _bench(argv + ["--out", str(tmp_path / "none")])
+    text = (tmp_path / "none" / "bilagrid_cpu.md").read_text()
+    assert f"| {floors.HEADER} |" in text and "x | - |" in text and "'-', no floors of this machine" in text
+    _bench(["floors", *TINY_FLOORS, "--out", str(tmp_path / "with")])
+    _bench(argv + ["--out", str(tmp_path / "with")])
+    result = json.loads((tmp_path / "with" / "bilagrid_cpu.json").read_text())
+    table = result["floors"]["table"]
+    for row in result["rows"]:
+        count = counts.bilagrid(8, 12, 16, 16, 8, row["xy"] == "explicit")
+        assert row["forward_x_floor"] == pytest.approx(row["forward_ms"] / _floor_ms(count, table, "forward"))
+        assert f"x | {floors.cell(row)} |" in (tmp_path / "with" / "bilagrid_cpu.md").read_text()
