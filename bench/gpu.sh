@@ -2,7 +2,7 @@
 # Everything that waits for a card, in one run on a CUDA machine, most valuable first. Each
 # step writes its results under --out as soon as they exist, so a run cut short keeps what it
 # had; a step that fails is noted in gpu_run.md and the next one runs.
-#   bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,floors,op,bilagrid,evaluate,register,train] [--carry DIR]
+#   bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,floors,op,bilagrid,evaluate,register,train,real] [--carry DIR]
 #        [--archive FILE.tar.gz] [--resume] [--dry-run]
 # --archive: after every step, the whole --out folder as one archive (where only a few files
 #   may come back from the machine).
@@ -25,11 +25,14 @@
 #   register  bench register --methods gave on the carried frames (pairs/s): register_cuda.md
 #   train     bench train (--curve-steps 300, --profile) against the train baseline's gave:
 #             train_cuda.md, train_cuda_loss.png, train_cuda_profile.md
+#   real      gave.train --config configs/gave_real.toml at 128x128 on the scenes that
+#             gpu_prepare.sh --scenes carried (REAL_STEPS steps, default 3000, within
+#             REAL_SECONDS, default 300): the run folder (checkpoints, curve.png) in gave_real/
 set -uo pipefail
 cd "$(dirname "$0")/.."
 clone=$(pwd)
-out="" carry=.device_carry steps=build,tests,identity,floors,op,bilagrid,evaluate,register,train dry=0 archive="" resume=0
-usage="usage: bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,floors,op,bilagrid,evaluate,register,train] [--carry DIR] [--archive FILE] [--resume] [--dry-run]"
+out="" carry=.device_carry steps=build,tests,identity,floors,op,bilagrid,evaluate,register,train,real dry=0 archive="" resume=0
+usage="usage: bash bench/gpu.sh [--out DIR] [--steps build,tests,identity,floors,op,bilagrid,evaluate,register,train,real] [--carry DIR] [--archive FILE] [--resume] [--dry-run]"
 while [ $# -gt 0 ]; do
   [ "$1" = --dry-run ] && { dry=1; shift; continue; }
   [ "$1" = --resume ] && { resume=1; shift; continue; }
@@ -44,7 +47,7 @@ while [ $# -gt 0 ]; do
   shift 2
 done
 for s in ${steps//,/ }; do
-  case "$s" in build|tests|identity|floors|op|bilagrid|evaluate|register|train) ;; *) echo "gpu.sh: --steps: unknown step $s" >&2; exit 2 ;; esac
+  case "$s" in build|tests|identity|floors|op|bilagrid|evaluate|register|train|real) ;; *) echo "gpu.sh: --steps: unknown step $s" >&2; exit 2 ;; esac
 done
 [ -f "$carry/manifest.sh" ] || { echo "gpu.sh: no $carry/manifest.sh: run bash bench/gpu_prepare.sh first" >&2; exit 2; }
 source "$carry/manifest.sh"
@@ -180,6 +183,18 @@ if wants train; then
   BENCH_COMMIT=$COMMIT run_step train 300 python -m bench train --device cuda --root "$frames" --curve-steps 300 \
     --profile "${baseline_args[@]}" --out "$out"
   finished train
+fi
+if wants real; then
+  if [ -z "${SCENES:-}" ]; then
+    log real "skipped: no scenes carried (bash bench/gpu_prepare.sh --scenes)" "-"
+  else
+    # the config's roots are ../shared/data/<scene> beside the clone: the carried copies there
+    data=$(dirname "$clone")/shared/data
+    [ -e "$data" ] || [ $dry = 1 ] || { mkdir -p "$(dirname "$data")" && ln -s "$carry/$SCENES" "$data"; }
+    BENCH_COMMIT=$COMMIT run_step real "${REAL_SECONDS:-300}" python -m gave.train --config configs/gave_real.toml \
+      --size 128 --device cuda --steps "${REAL_STEPS:-3000}" --out "$out/gave_real"
+  fi
+  finished real
 fi
 log all "done" "${SECONDS} s"
 cat "$out/gpu_run.md"

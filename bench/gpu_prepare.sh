@@ -3,19 +3,20 @@
 # travels with the tree to the card (git ignores it): the baselines' trees, fused-bilagrid's
 # source and the shared 7-Scenes frames. Nothing here needs a GPU.
 #   bash bench/gpu_prepare.sh [--carry DIR] [--op-baseline COMMIT] [--evaluate-baseline COMMIT]
-#        [--train-baseline COMMIT] [--frames DIR] [--fused-bilagrid GIT_DIR]
+#        [--train-baseline COMMIT] [--frames DIR] [--fused-bilagrid GIT_DIR] [--scenes DIR,DIR,...]
 # --op-baseline: the build the op's bit identity and table compare with (default: HEAD, the
 #   previous main when the tree holds kernel changes); --evaluate-baseline and
 #   --train-baseline: the gave of bench evaluate's and bench train's baseline rows (defaults:
 #   18f6a5b and af89881, the issues' references); --frames: a 3DMatch-layout sequence
 #   (default: ../shared/data/7scenes-redkitchen beside the clone); --fused-bilagrid: a git
 #   directory of github.com/harry7557558/fused-bilagrid (optional: its rows are left out
-#   without it).
+#   without it); --scenes: RGB-D scene folders for gpu.sh's real step (configs/gave_real.toml's
+#   ../shared/data/<scene>), carried beside the frames (optional: the step is skipped without them).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 carry=.device_carry op_base=HEAD eval_base=18f6a5b train_base=af89881
-frames=../shared/data/7scenes-redkitchen fused=""
-usage="usage: bash bench/gpu_prepare.sh [--carry DIR] [--op-baseline C] [--evaluate-baseline C] [--train-baseline C] [--frames DIR] [--fused-bilagrid GIT_DIR]"
+frames=../shared/data/7scenes-redkitchen fused="" scenes=""
+usage="usage: bash bench/gpu_prepare.sh [--carry DIR] [--op-baseline C] [--evaluate-baseline C] [--train-baseline C] [--frames DIR] [--fused-bilagrid GIT_DIR] [--scenes DIR,...]"
 while [ $# -gt 0 ]; do
   [ $# -ge 2 ] || { echo "$usage" >&2; exit 2; }
   case "$1" in
@@ -25,6 +26,7 @@ while [ $# -gt 0 ]; do
     --train-baseline) train_base="$2" ;;
     --frames) frames="$2" ;;
     --fused-bilagrid) fused="$2" ;;
+    --scenes) scenes="$2" ;;
     *) echo "$usage" >&2; exit 2 ;;
   esac
   shift 2
@@ -33,6 +35,7 @@ for c in "$op_base" "$eval_base" "$train_base"; do
   git rev-parse --verify -q "$c^{commit}" >/dev/null || { echo "gpu_prepare: no commit $c here" >&2; exit 2; }
 done
 [ -d "$frames" ] || { echo "gpu_prepare: --frames: no folder $frames" >&2; exit 2; }
+for d in ${scenes//,/ }; do [ -d "$d" ] || { echo "gpu_prepare: --scenes: no folder $d" >&2; exit 2; }; done
 [ -z "$fused" ] || git --git-dir "$fused" rev-parse -q --verify HEAD >/dev/null ||
   { echo "gpu_prepare: --fused-bilagrid: $fused is not a git directory" >&2; exit 2; }
 case "$(realpath -m "$carry")/" in  # inside the clone it must be ignored (it is never committed)
@@ -82,6 +85,9 @@ def whole_number(low, high=None):
 PY
 done
 cp -r "$frames" "$tmp/frames/$(basename "$frames")"
+for d in ${scenes//,/ }; do  # beside the frames (a scene that is the frames is carried once)
+  [ -e "$tmp/frames/$(basename "$d")" ] || cp -r "$d" "$tmp/frames/$(basename "$d")"
+done
 if [ -n "$fused" ]; then
   mkdir -p "$tmp/fused-bilagrid"
   git --git-dir "$fused" archive HEAD | tar -x -C "$tmp/fused-bilagrid"
@@ -96,6 +102,7 @@ EVALUATE_BASELINE=$(git rev-parse --short "$eval_base")
 TRAIN_BASELINE=$(git rev-parse --short "$train_base")
 FRAMES=frames/$(basename "$frames")
 FUSED_BILAGRID=${fused_commit:-}
+SCENES=${scenes:+frames}
 EOF
 rm -rf "$carry"
 mv "$tmp" "$carry"

@@ -221,13 +221,18 @@ def test_gpu_prepare_gathers_the_carry_and_the_dry_run_lists_every_step(tmp_path
     frames = tmp_path / "seq"
     frames.mkdir()
     (frames / "camera-intrinsics.txt").write_text("585 0 320\n0 585 240\n0 0 1\n")
+    other = tmp_path / "other-scene"
+    other.mkdir()
+    (other / "camera-intrinsics.txt").write_text("585 0 320\n0 585 240\n0 0 1\n")
     carry, out = tmp_path / "carry", tmp_path / "out"
     prep = subprocess.run(["bash", "bench/gpu_prepare.sh", "--carry", str(carry), "--op-baseline", "HEAD",
-                           "--evaluate-baseline", "HEAD", "--train-baseline", "HEAD", "--frames", str(frames)],
-                          cwd=root, capture_output=True, text=True, timeout=300)
+                           "--evaluate-baseline", "HEAD", "--train-baseline", "HEAD", "--frames", str(frames),
+                           "--scenes", f"{frames},{other}"], cwd=root, capture_output=True, text=True, timeout=300)
     assert prep.returncode == 0, prep.stderr
     manifest = (carry / "manifest.sh").read_text()
-    assert "FRAMES=frames/seq" in manifest and "FUSED_BILAGRID=\n" in manifest
+    assert "FRAMES=frames/seq" in manifest and "FUSED_BILAGRID=\n" in manifest and "SCENES=frames\n" in manifest
+    # the scenes beside the frames, the one that is the frames carried once
+    assert sorted(p.name for p in (carry / "frames").iterdir()) == ["other-scene", "seq"]
     assert (carry / "op-baseline" / "csrc" / "bilateral_slice" / "ops.cpp").is_file()
     assert (carry / "op-baseline" / "setup.py").is_file() and not (carry / "op-baseline" / "bench").exists()
     for name in ("evaluate-baseline", "train-baseline"):
@@ -242,10 +247,11 @@ def test_gpu_prepare_gathers_the_carry_and_the_dry_run_lists_every_step(tmp_path
     assert dry.returncode == 0, dry.stderr
     run = (out / "gpu_run.md").read_text()
     for step in ("build", "tests", "identity_this", "identity_baseline", "floors", "op_baseline", "op", "bilagrid",
-                 "evaluate_baseline", "evaluate", "train_baseline", "train"):
+                 "evaluate_baseline", "evaluate", "register", "train_baseline", "train", "real"):
         assert f"| {step} | would run: " in run
     assert f"(in {carry / 'op-baseline'}) python -m bench identity --device cuda" in run
     assert f"(in {carry / 'train-baseline'}) python -m bench train --device cuda --root {carry / 'frames' / 'seq'}" in run
+    assert "python -m gave.train --config configs/gave_real.toml --size 128 --device cuda" in run
     assert (tmp_path / "all.tar.gz").stat().st_size > 0
     # --resume: the steps an earlier call finished on this tree are skipped, the build never.
     commit = next(line.split("=", 1)[1] for line in manifest.splitlines() if line.startswith("COMMIT="))
