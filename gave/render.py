@@ -6,7 +6,7 @@ with alpha = clamp(exp(-d^2 / r^2), 0, 0.99), d the distance to the pixel centre
 No step asks the host for a value or makes a shape that depends on the data (no host
 synchronisation on CUDA, one graph under torch.compile): every candidate fragment stays,
 and those that cover no pixel, or are not among their pixel's k nearest, are summed
-into a dump pixel past the images, which is dropped."""
+into dump pixels past the images, which are dropped."""
 
 import functools
 import math
@@ -18,6 +18,10 @@ from .geometry import project
 RADIUS = 2.0
 POINTS_PER_PIXEL = 16
 MAX_ALPHA = 0.99
+# Dropped fragments are summed into this many dump pixels, fragment by fragment in turn: the
+# million or so of a training batch added into one pixel serialised a card's atomic adds
+# (the render took 15.9 ms of an H200's step against 4.5 ms for the compacting renderer).
+DUMP_PIXELS = 4096
 
 
 @functools.lru_cache(maxsize=None)
@@ -76,20 +80,21 @@ def render_points(points, values, K, H, W, radius=RADIUS, k=POINTS_PER_PIXEL):
     pixel = torch.where(ok, ((by_depth // N)[:, None] * H + py) * W + px, dump).flatten()
     # Keep the k nearest of each pixel: a fragment's rank is its position in the sorted
     # fragments less that of its pixel's first.
-    index = torch.int32 if dump < 2**31 else torch.int64  # (int32 sorts faster)
+    index = torch.int32 if dump + DUMP_PIXELS < 2**31 else torch.int64  # (int32 sorts faster)
     pixel, order = torch.sort(pixel.to(index), stable=True)
     position = torch.arange(pixel.numel(), device=pixel.device, dtype=index)
     rank = position - _run_starts(pixel, position)
     keep = (rank < k) & (pixel < dump)
-    pixel = torch.where(keep, pixel, dump).long()  # (index_add is slower with int32 indices)
+    spread = dump + position.remainder(DUMP_PIXELS)
+    pixel = torch.where(keep, pixel, spread).long()  # (index_add is slower with int32 indices)
     alpha = torch.exp(-d2.flatten().index_select(0, order) / radius**2).clamp(0, MAX_ALPHA)
     # where, not a product: a dropped fragment's gradient is exactly 0, even where its
     # point's value is not finite.
     alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
     carried = torch.cat([values.reshape(B * N, C), z.reshape(B * N, 1)], 1).index_select(0, by_depth)
     frag = carried.index_select(0, order // d2.shape[1]) * alpha[:, None]
-    num = frag.new_zeros(dump + 1, C + 1).index_add(0, pixel, frag)[:dump]
-    den = alpha.new_zeros(dump + 1).index_add(0, pixel, alpha)[:dump]
+    num = frag.new_zeros(dump + DUMP_PIXELS, C + 1).index_add(0, pixel, frag)[:dump]
+    den = alpha.new_zeros(dump + DUMP_PIXELS).index_add(0, pixel, alpha)[:dump]
     out = (num / den.clamp_min(1e-8)[:, None]).reshape(B, H, W, C + 1).permute(0, 3, 1, 2)
     mask = (den > 0).reshape(B, 1, H, W)
     return out[:, :C], mask, out[:, C:]
