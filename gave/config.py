@@ -138,6 +138,11 @@ class TrainConfig:
     supervised: bool = _option(False, "ground-truth pose loss instead of UR&R's losses")
     # data
     data: DataConfig = field(default_factory=DataConfig)
+    # Several sources of training pairs ([[sources]] tables of a config file, each a
+    # DataConfig): the training set is all their pairs; empty, it is `data`'s alone.
+    sources: list = field(default_factory=list)
+    # The learning curve's held-out sets ([[heldout]] tables): {name: DataConfig}.
+    heldout: dict = field(default_factory=dict)
     workers: int = _option(0, "data-loading processes", low=0)
     cache: bool = _option(False, "load every pair once into memory (with --workers processes)")
     # optimisation (the paper's: Adam, lr 1e-4, eps 1e-4, weight decay 1e-6, batch 8)
@@ -185,8 +190,12 @@ def check_value(f, value):
     return meta["check"](value) if meta.get("check") else None
 
 
+# TrainConfig's fields that hold data sets rather than one option (no flag of their own).
+SET_FIELDS = ("data", "sources", "heldout")
+
+
 def _option_fields(cls):
-    return [f for f in fields(cls) if f.name != "data"]
+    return [f for f in fields(cls) if f.name not in SET_FIELDS]
 
 
 DATA_FIELDS = {f.name for f in fields(DataConfig)}
@@ -409,18 +418,41 @@ def given_values(args):
             "flags": dict(given_options(args, TrainConfig), **given_options(args, DataConfig))}
 
 
+def check_sets(config, source="command line"):
+    """The checks across a run's data sets: every source and held-out set at the run's size
+    (a batch stacks pairs of one size)."""
+    for what, data in [(f"sources[{i}]", d) for i, d in enumerate(config.sources)] + [
+            (f"held-out set {name!r}", d) for name, d in config.heldout.items()]:
+        if data.size != config.data.size:
+            raise ConfigError(f"{source}: {what} has size {data.size}, the run {config.data.size}: one size for all")
+    return config
+
+
 def config_from(given):
-    """The TrainConfig of given_values(args): the defaults, the file, then the flags."""
+    """The TrainConfig of given_values(args): the defaults, the file, then the flags; a
+    file's [[sources]] and [[heldout]] tables as gave.sources reads them."""
+    from .sources import TABLES, sets_from_file
+
+    file = dict(given["file"])
+    tables = {key: file.pop(key) for key in TABLES if key in file}
+    flat = dict(file)
+    flat.update(flat.pop("data", None) or {})
     config = TrainConfig()
     if given["source"]:
-        config = merge(config, given["file"], given["source"])
+        config = merge(config, file, given["source"])
     config = merge(config, given["flags"], "command line")
+    if tables:
+        config = dataclasses.replace(config, **sets_from_file(tables, flat, given["flags"], given["source"]))
     if not config.resume:  # a resumed run takes the checkpoint's config, checked when it was trained
-        check_data(config.data)
-        file = dict(given["file"])
-        file.update(file.pop("data", None) or {})
-        check_used(config, file, TrainConfig(), given["source"])
-        check_used(config, given["flags"], TrainConfig())
+        if config.sources:  # each source's data options were checked with it
+            flat, flags = ({k: v for k, v in d.items() if k.replace("-", "_") not in DATA_FIELDS}
+                           for d in (flat, given["flags"]))
+        else:
+            check_data(config.data)
+            flags = given["flags"]
+        check_used(config, flat, TrainConfig(), given["source"])
+        check_used(config, flags, TrainConfig())
+        check_sets(config, given["source"] or "command line")
     return config
 
 
@@ -451,6 +483,9 @@ def data_from_args(args, defaults, parser=None):
 def train_config_from_dict(values, source):
     """A TrainConfig from a checkpoint's saved config: nested (this format) or flat (the
     data options beside the others, as checkpoints before DataConfig hold them)."""
+    from .sources import TABLES, sets_from_checkpoint
+
     values = dict(values)
     values.pop("boost_alignment", None)
-    return merge(TrainConfig(), values, source)
+    sets = sets_from_checkpoint({key: values.pop(key) for key in TABLES if key in values}, source)
+    return dataclasses.replace(merge(TrainConfig(), values, source), **sets)

@@ -23,15 +23,16 @@ import warnings
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader, DistributedSampler
+from torch.utils.data import ConcatDataset, DataLoader, DistributedSampler
 from tqdm import tqdm
 
 from .checkpoint import (LAST, CheckpointError, build_model, check_weights, checkpoint_config, load_checkpoint,
                          pick_device, remove_stale_temporaries, save_atomic, training_checkpoint)
-from .config import RESUMABLE, ConfigError, add_arguments, config_from, given_values
+from .config import RESUMABLE, ConfigError, add_arguments, check_sets, config_from, given_values
 from .data import InMemory, build_dataset, loader_workers
 from .errors import UserError, add_debug_flag, first_line, reported
 from .run_folder import owned
+from .sources import TABLES, difference
 
 class OutOfMemory(UserError):
     """The run does not fit in the device's memory; the message says what to lower."""
@@ -186,6 +187,10 @@ def resumed_config(config, given, source):
     if isinstance(given.get("data"), dict):  # a config file's [data] table
         given.update(given.pop("data"))
     given = {name.replace("-", "_"): value for name, value in given.items()}
+    for key in TABLES:  # a config file's [[sources]] or [[heldout]], as `config` holds them resolved
+        if given.pop(key, None) is not None and (apart := difference(key, getattr(config, key), getattr(saved, key))):
+            raise ConfigError(f"{source}: the config file's {key} differ from the checkpoint's ({apart}): --resume "
+                              f"continues the run on the data it was trained and measured on")
     for name, value in given.items():
         if name in RESUMABLE or name in ("out", "config", "overwrite"):
             continue
@@ -195,8 +200,8 @@ def resumed_config(config, given, source):
                 f"--resume continues the run as it was trained; only {', '.join('--' + n.replace('_', '-') for n in RESUMABLE)} "
                 f"may change")
     kept = {name: value for name, value in given.items() if name in RESUMABLE}
-    return dataclasses.replace(saved, out=config.out, resume=True,
-                               **{k: v for k, v in kept.items() if k != "resume"}), ckpt
+    resumed = dataclasses.replace(saved, out=config.out, resume=True, **{k: v for k, v in kept.items() if k != "resume"})
+    return check_sets(resumed, source), ckpt
 
 
 def batches(dataset, config, world, rank, start_step):
@@ -221,8 +226,10 @@ def to_device(batch, device):
 
 
 def training_set(config, progress=True):
-    """The training pairs that `config` names, in memory if config.cache."""
-    dataset = build_dataset(config.data, seed=config.seed)
+    """The training pairs that `config` names (those of all its sources, one after the
+    other, where it has sources), in memory if config.cache."""
+    parts = [build_dataset(data, seed=config.seed) for data in config.sources or [config.data]]
+    dataset = parts[0] if len(parts) == 1 else ConcatDataset(parts)
     return InMemory(dataset, config.workers, progress) if config.cache else dataset
 
 
@@ -257,6 +264,7 @@ def _train(config, progress, dataset, checkpoint):
     if config.amp and device.type != "cuda":
         raise ConfigError(f"--amp needs a CUDA device (bfloat16 autocast), not {device}")
     is_main = rank == 0
+    check_sets(config, "the config")
     last = os.path.join(config.out, LAST)
     ckpt = None
     if config.resume:
