@@ -158,13 +158,17 @@ class TrainConfig:
     out: str = _option("runs/gave", "the run's folder: checkpoint, logs",
                        check=lambda v: None if v.strip() else "must name a folder, got ''")
     log_every: int = _option(10, "steps between log rows", low=1)
+    curve_every: int = _option(0, "steps between learning-curve points on the held-out sets (curve.csv, curve.png); "
+                                  "0: no curve", low=0)
+    curve_pairs: int = _option(16, "the learning curve's pairs per held-out set at most (spread over the set)", low=1)
     checkpoint_every: int = _option(100, "steps between checkpoints", low=1)
     resume: bool = _option(False, "continue the run in --out where it stopped")
     overwrite: bool = _option(False, "start again in an --out that holds a run (its checkpoint and logs go)")
 
 
 # What a resumed run may change: how far it goes and how it reports, not what it trains.
-RESUMABLE = ("steps", "workers", "cache", "device", "log_every", "checkpoint_every", "resume", "backend")
+RESUMABLE = ("steps", "workers", "cache", "device", "log_every", "checkpoint_every", "resume", "backend",
+             "curve_every")
 
 
 def check_value(f, value):
@@ -420,11 +424,14 @@ def given_values(args):
 
 def check_sets(config, source="command line"):
     """The checks across a run's data sets: every source and held-out set at the run's size
-    (a batch stacks pairs of one size)."""
+    (a batch stacks pairs of one size), and held-out sets for a learning curve to measure."""
     for what, data in [(f"sources[{i}]", d) for i, d in enumerate(config.sources)] + [
             (f"held-out set {name!r}", d) for name, d in config.heldout.items()]:
         if data.size != config.data.size:
             raise ConfigError(f"{source}: {what} has size {data.size}, the run {config.data.size}: one size for all")
+    if config.curve_every and not config.heldout:
+        raise ConfigError(f"{source}: option 'curve_every' ({config.curve_every}) needs held-out sets: [[heldout]] "
+                          f"tables in the config file (or --curve-every 0)")
     return config
 
 

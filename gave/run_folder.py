@@ -5,6 +5,7 @@ in `<folder>/.lock.owner`. The lock is reentrant within a process (gave.train's 
 line takes it before reading the checkpoint it resumes; train() takes it again)."""
 
 import contextlib
+import csv
 import os
 import shutil
 import socket
@@ -101,3 +102,17 @@ def owned(folder):
         lock.release()
         if created and set(os.listdir(folder)) <= {LOCK}:  # nothing was written: leave no folder behind
             shutil.rmtree(folder, ignore_errors=True)
+
+
+def keep_rows_until(path, step):
+    """Keeps the rows of a run's CSV log (log.csv, curve.csv: the step first) up to `step`,
+    rewritten atomically: a resumed run logs the later steps again."""
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))
+    keep = rows[:1] + [r for r in rows[1:] if r and r[0].isdigit() and int(r[0]) <= step]
+    if len(keep) == len(rows):
+        return
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w", newline="", encoding="utf-8") as f:
+        csv.writer(f).writerows(keep)
+    os.replace(tmp, path)

@@ -28,10 +28,11 @@ from tqdm import tqdm
 
 from .checkpoint import (LAST, CheckpointError, build_model, check_weights, checkpoint_config, load_checkpoint,
                          pick_device, remove_stale_temporaries, save_atomic, training_checkpoint)
+from . import curve
 from .config import RESUMABLE, ConfigError, add_arguments, check_sets, config_from, given_values
 from .data import InMemory, build_dataset, loader_workers
 from .errors import UserError, add_debug_flag, first_line, reported
-from .run_folder import owned
+from .run_folder import keep_rows_until, owned
 from .sources import TABLES, difference
 
 class OutOfMemory(UserError):
@@ -85,7 +86,7 @@ class Logger:
         self.csv_path = os.path.join(out, LOG)
         new = resume_step is None or not os.path.exists(self.csv_path) or os.path.getsize(self.csv_path) == 0
         if not new:
-            _truncate_log(self.csv_path, resume_step)
+            keep_rows_until(self.csv_path, resume_step)
         self.file = open(self.csv_path, "w" if new else "a", newline="", encoding="utf-8")
         self.csv = csv.DictWriter(self.file, self.FIELDS)
         if new:
@@ -115,43 +116,37 @@ class Logger:
 
 
 def check_logs(out, resume):
-    """Before the first step: log.csv must be a file and tensorboard/ a folder where they
-    exist, and, for a resumed run, log.csv the CSV this Logger wrote (a header row of
-    Logger.FIELDS); else a UserError naming it. An empty log.csv (killed before the
-    header reached the disk) is started again."""
-    path, events = os.path.join(out, LOG), os.path.join(out, EVENTS)
+    """Before the first step: log.csv and curve.csv must be files and tensorboard/ a folder
+    where they exist, and, for a resumed run, each CSV the one this training wrote (a header
+    row of Logger.FIELDS, gave.curve.FIELDS); else a UserError naming it. An empty CSV
+    (killed before the header reached the disk) is started again."""
+    events = os.path.join(out, EVENTS)
     problem = None
     if os.path.lexists(events) and not os.path.isdir(events):
         path, problem = events, "is not a folder"
-    elif os.path.lexists(path) and not os.path.isfile(path):
-        problem = "is not a file"
-    elif resume and os.path.isfile(path):
-        try:
-            with open(path, newline="", encoding="utf-8") as f:
-                rows = list(csv.reader(f))  # all of it, as _truncate_log reads it after the first step
-            header = rows[0] if rows else None
-        except (OSError, UnicodeDecodeError, csv.Error) as e:
-            problem = f"does not read as CSV text ({first_line(e)})"
-        else:
-            if header is not None and tuple(header) != Logger.FIELDS:  # empty: the Logger starts it again
-                problem = f"does not start with the header {','.join(Logger.FIELDS)}"
+    for name, fields in ((LOG, Logger.FIELDS), (curve.CURVE, curve.FIELDS)):
+        if problem:
+            break
+        path = os.path.join(out, name)
+        if os.path.lexists(path) and not os.path.isfile(path):
+            problem = "is not a file"
+        elif resume and os.path.isfile(path):
+            problem = _csv_problem(path, fields)
     if problem:
         what = "--resume" if resume else "--out"
         raise UserError(f"{what}: {path} {problem}: it is not a log this training wrote; move it away"
                         + (" to resume with a new log, or start again with --overwrite" if resume else ""))
 
 
-def _truncate_log(path, step):
-    """Keeps log.csv's rows up to `step`, rewritten atomically."""
-    with open(path, newline="", encoding="utf-8") as f:
-        rows = list(csv.reader(f))
-    keep = rows[:1] + [r for r in rows[1:] if r and r[0].isdigit() and int(r[0]) <= step]
-    if len(keep) == len(rows):
-        return
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w", newline="", encoding="utf-8") as f:
-        csv.writer(f).writerows(keep)
-    os.replace(tmp, path)
+def _csv_problem(path, fields):
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))  # all of it, as keep_rows_until reads it after the first step
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        return f"does not read as CSV text ({first_line(e)})"
+    if rows and tuple(rows[0]) != fields:  # empty: it is started again
+        return f"does not start with the header {','.join(fields)}"
+    return None
 
 
 # What a run writes into its folder; a folder holding any of them is a run (one killed
@@ -164,7 +159,7 @@ def existing_run(out):
     run without a checkpoint (log.csv, tensorboard/)"), None when it holds none."""
     path = os.path.join(out, LAST)
     if not os.path.exists(path):
-        logs = [name + ("/" if name == EVENTS else "") for name in (LOG, EVENTS)
+        logs = [name + ("/" if name == EVENTS else "") for name in (LOG, curve.CURVE, EVENTS)
                 if os.path.lexists(os.path.join(out, name))]
         return f"a run without a checkpoint ({', '.join(logs)}: stopped before its first save)" if logs else None
     try:
@@ -295,7 +290,13 @@ def _train(config, progress, dataset, checkpoint):
     if len(dataset) < config.batch_size * world:
         raise ConfigError(f"--batch-size {config.batch_size}: the dataset has {len(dataset)} pairs, fewer than one "
                           f"batch of {config.batch_size} per process x {world} processes")
-    state = {"logger": None}
+    sets = curve.heldout_sets(config) if config.curve_every and is_main else {}
+    # The curve's point at the first step (0, or the checkpoint's where it has no point yet:
+    # a run stopped while measuring it); the rows from it on are measured again.
+    measure_now = bool(sets) and step % config.curve_every == 0 and (
+        not config.resume or step not in curve.steps_measured(config.out, sets))
+    curve_kept = step - 1 if measure_now else step
+    state = {"logger": None, "curve": None, "points": []}
 
     def prepare_output():
         """The run's folder, made ready before the first write (after the first step, or on
@@ -306,9 +307,21 @@ def _train(config, progress, dataset, checkpoint):
             if config.overwrite and not config.resume:
                 _clear_run(config.out)
             state["logger"] = Logger(config.out, start_step if config.resume else None)
+            if sets or (config.resume and os.path.isfile(os.path.join(config.out, curve.CURVE))):
+                state["curve"] = curve.CurveLog(config.out, curve_kept if config.resume else None)
+        if state["curve"] is not None:  # the points measured before the folder was ready, too
+            while state["points"]:
+                state["curve"].write(*state["points"].pop(0))
         return state["logger"]
 
+    def curve_point(at):
+        state["points"].append((at, curve.measure(model, sets, device, config.seed)))
+        if at > start_step:  # a step has run: the folder may be written
+            prepare_output()
+
     start_step = step
+    if measure_now:
+        curve_point(step)
     net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None) \
         if distributed else model
 
@@ -340,6 +353,8 @@ def _train(config, progress, dataset, checkpoint):
                            "elapsed_s": time.perf_counter() - start}
                     row.update({k: v.item() for k, v in out.get("losses", {}).items()})
                     prepare_output().log(row)
+                if sets and step % config.curve_every == 0:  # before the checkpoint: a resume from it has it
+                    curve_point(step)
                 if step % config.checkpoint_every == 0:
                     checkpoint()
                 if step >= config.steps:
@@ -358,19 +373,21 @@ def _train(config, progress, dataset, checkpoint):
         raise
     finally:
         bar.close()
-        if state["logger"]:
-            state["logger"].close()
+        for log in (state["logger"], state["curve"]):
+            if log:
+                log.close()
     if is_main and progress:
         peak = (f"; peak GPU memory {torch.cuda.max_memory_allocated(device) / 2**20:.0f} MiB"
                 if device.type == "cuda" else "")
-        print(f"trained {step} steps; checkpoint {last}, logs {os.path.join(config.out, 'log.csv')}{peak}",
+        curves = f", learning curve {os.path.join(config.out, curve.CURVE)} (.png)" if sets else ""
+        print(f"trained {step} steps; checkpoint {last}, logs {os.path.join(config.out, LOG)}{curves}{peak}",
               file=sys.stderr)
     return model
 
 
 def _clear_run(out):
     """--overwrite: the previous run's checkpoint and logs go (only those: other files stay)."""
-    for name in (LAST, LOG):
+    for name in (LAST, LOG, curve.CURVE, curve.PLOT):
         if os.path.isfile(os.path.join(out, name)) or os.path.islink(os.path.join(out, name)):
             os.remove(os.path.join(out, name))
     shutil.rmtree(os.path.join(out, EVENTS), ignore_errors=True)

@@ -84,8 +84,9 @@ spacing = 8
      ["heldout[1]", "a second held-out set named 'a@20'"]),
     ('[[heldout]]\nname = 7\ndataset = "3dmatch"\nroot = "a"\n', ["heldout[0]", "'name' must be text"]),
     ('[[sources]]\nname = "a"\ndataset = "3dmatch"\nroot = "a"\n', ["sources[0]", "unknown option 'name'"]),
+    ('curve_every = 5\n[[sources]]\ndataset = "3dmatch"\nroot = "a"\n', ["'curve_every' (5) needs held-out sets"]),
 ], ids=["unknown", "spacing", "frames", "root", "dataset", "unused", "size", "both-spacings", "spacings-value",
-        "spacings-type", "not-tables", "same-name", "name-type", "name-in-sources"])
+        "spacings-type", "not-tables", "same-name", "name-type", "name-in-sources", "curve-without-sets"])
 def test_a_bad_table_is_one_line_naming_the_file_the_table_and_the_option(tmp_path, capsys, text, words):
     path = _file(tmp_path, text)
     with pytest.raises(ConfigError) as info:
@@ -150,8 +151,10 @@ def test_a_checkpoint_records_its_sources_and_a_resume_refuses_others(tmp_path, 
         assert ckpt["step"] == steps and ckpt["config"]["sources"] == saved
 
 
-def test_a_source_of_another_size_is_refused(tmp_path):
+def test_a_source_of_another_size_or_a_curve_without_held_out_sets_is_refused(tmp_path):
     data = DataConfig(size=32, scenes=1, pairs_per_scene=2)
     with pytest.raises(ConfigError, match=r"sources\[1\] has size 16, the run 32"):
         train(TrainConfig(data=data, sources=[data, DataConfig(size=16)], out=str(tmp_path / "r")), progress=False)
+    with pytest.raises(ConfigError, match="'curve_every' \\(2\\) needs held-out sets"):
+        train(TrainConfig(data=data, curve_every=2, out=str(tmp_path / "r")), progress=False)
     assert not (tmp_path / "r").exists()
