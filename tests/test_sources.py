@@ -1,21 +1,26 @@
 """gave.sources: a training run on several data sets from one config file ([[sources]],
 [[heldout]]): how the tables read (the file's options under them, the flags over them),
 their one-line errors, the training set as all the sources' pairs, a checkpoint that
-records them and a resume that refuses others."""
+records them and a resume that refuses others; and the shipped configs/gave_real.toml on
+the shared real scenes (skipped without them)."""
 
 import argparse
 import dataclasses
 import os
+import re
 
 import pytest
 import torch
 
 from gave.checkpoint import LAST, load_checkpoint
+from gave.clone import ROOT, SHARED_DATA
 from gave.config import ConfigError, DataConfig, TrainConfig, add_arguments, from_args
 from gave.data import build_dataset
 from gave.train import train, training_set
 from tests.test_data import _write_threedmatch
 from tests.test_user_inputs import _in_process, _one_line_error
+
+REAL = os.path.join(ROOT, "configs", "gave_real.toml")
 
 
 def _config(path, *flags):
@@ -158,3 +163,53 @@ def test_a_source_of_another_size_or_a_curve_without_held_out_sets_is_refused(tm
     with pytest.raises(ConfigError, match="'curve_every' \\(2\\) needs held-out sets"):
         train(TrainConfig(data=data, curve_every=2, out=str(tmp_path / "r")), progress=False)
     assert not (tmp_path / "r").exists()
+
+
+# --- the shipped configs/gave_real.toml on the shared real scenes
+
+@pytest.fixture
+def real_data():
+    if not os.path.isdir(SHARED_DATA):
+        pytest.skip(f"the shared real RGB-D data is not at {SHARED_DATA}")
+    return SHARED_DATA
+
+
+def _documented_motion():
+    """{(scene, part, spacing): (rot mean, rot max, trans mean, trans max, pairs)} of the
+    config's comment table."""
+    rows, scene, part = {}, None, None
+    for line in open(REAL, encoding="utf-8"):
+        if "training (frames" in line or "held out (frames" in line:
+            part = "training" if "training" in line else "held out"
+        m = re.match(r"#\s+([a-z0-9]+-[a-z0-9-]+)?\s+(\d+)\s+([\d.]+) / +([\d.]+)\s+([\d.]+) / +([\d.]+)\s+(\d+)\s*$", line)
+        if m:
+            scene = m.group(1) or scene
+            rows[(scene, part, int(m.group(2)))] = tuple(float(x) for x in m.groups()[2:])
+    return rows
+
+
+def test_the_real_config_measures_as_its_comment_says(real_data, monkeypatch):
+    from gave.motion import motion
+
+    monkeypatch.chdir(ROOT)  # its roots are relative to the repository, as every config's
+    config = _config(REAL)
+    assert config.data.size == 64 and config.curve_every > 0 and config.curve_pairs == 16
+    documented = _documented_motion()
+    sets = [("training", d) for d in config.sources] + [("held out", d) for d in config.heldout.values()]
+    assert len(documented) == len(sets) == 21
+    widest = {}
+    for part, data in sets:
+        scene = os.path.basename(data.root)
+        pairs = build_dataset(data)
+        rot, trans = motion(pairs)
+        measured = (rot.mean().item(), rot.max().item(), trans.mean().item(), trans.max().item(), len(pairs))
+        assert documented[(scene, part, data.spacing)] == pytest.approx(measured, abs=0.051), (scene, data.spacing)
+        assert data.frames == ("0:0.7" if part == "training" else "0.7:1") and len(pairs) >= 3
+        if part == "training":
+            widest[scene] = max(widest.get(scene, 0), rot.max().item())
+    assert len(widest) == 3 and all(35 < w < 45 for w in widest.values()), widest  # up to about 40 degrees
+    spacings = {}
+    for data in config.heldout.values():  # each scene's held-out sets at 1, 2 and 4 times a training spacing
+        spacings.setdefault(data.root, []).append(data.spacing)
+    trained = {d.root: d.spacing for d in reversed(config.sources)}  # each scene's first
+    assert all(s == [trained[root], 2 * trained[root], 4 * trained[root]] for root, s in spacings.items())
