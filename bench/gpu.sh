@@ -192,7 +192,7 @@ if wants real; then
     data=$(dirname "$clone")/shared/data
     [ -e "$data" ] || [ $dry = 1 ] || { mkdir -p "$(dirname "$data")" && ln -s "$carry/$SCENES" "$data"; }
     BENCH_COMMIT=$COMMIT run_step real "${REAL_SECONDS:-300}" python -m gave.train --config configs/gave_real.toml \
-      --size 128 --device cuda --steps "${REAL_STEPS:-3000}" --out "$out/gave_real"
+      --size 128 --device cuda --workers 8 --curve-every 250 --steps "${REAL_STEPS:-3000}" --out "$out/gave_real"
   fi
   finished real
 fi

@@ -251,7 +251,7 @@ def test_gpu_prepare_gathers_the_carry_and_the_dry_run_lists_every_step(tmp_path
         assert f"| {step} | would run: " in run
     assert f"(in {carry / 'op-baseline'}) python -m bench identity --device cuda" in run
     assert f"(in {carry / 'train-baseline'}) python -m bench train --device cuda --root {carry / 'frames' / 'seq'}" in run
-    assert "python -m gave.train --config configs/gave_real.toml --size 128 --device cuda" in run
+    assert "python -m gave.train --config configs/gave_real.toml --size 128 --device cuda --workers 8" in run
     assert (tmp_path / "all.tar.gz").stat().st_size > 0
     # --resume: the steps an earlier call finished on this tree are skipped, the build never.
     commit = next(line.split("=", 1)[1] for line in manifest.splitlines() if line.startswith("COMMIT="))
