@@ -1,6 +1,7 @@
 """The classical baselines a user tries first, from Open3D (pip install .[baselines]):
 RGB-D odometry (the hybrid photometric and geometric term) from the identity, FPFH
-features with RANSAC global registration, and either refined by point-to-plane ICP.
+features with RANSAC global registration, and either refined by point-to-plane ICP
+(icp_refine, the one ICP of gave, which gave.refinement applies to any method's pose).
 
 Each takes one pair as the rest of gave holds it (rgb (3, H, W) in [-1, 1], depth (1, H, W)
 in metres with 0 for holes, K (3, 3) with pixel centres at +0.5) and returns Rt (3, 4) that
@@ -8,8 +9,10 @@ maps view-0 points into view 1, in float64. Settings are Open3D's defaults and t
 global registration tutorial, in metres."""
 
 import numpy as np
+import torch
 
 from .geometry import backproject
+from .refinement import REFINEMENTS, join, refine_pose, row, split
 
 # FPFH + RANSAC (Open3D's global registration tutorial at a 5 cm voxel).
 VOXEL = 0.05
@@ -17,9 +20,10 @@ RANSAC_ITERATIONS, RANSAC_CONFIDENCE = 100_000, 0.999
 # ICP on the clouds thinned to ICP_VOXEL, pairs up to ICP_DISTANCE apart (as SIFT's inliers).
 ICP_VOXEL = 0.01
 ICP_DISTANCE = 0.05
-NAMES = ("o3d-odometry", "o3d-odometry+icp", "o3d-fpfh", "o3d-fpfh+icp")
-LABELS = {"o3d-odometry": "Open3D RGB-D odometry", "o3d-odometry+icp": "Open3D RGB-D odometry + ICP",
-          "o3d-fpfh": "Open3D FPFH + RANSAC", "o3d-fpfh+icp": "Open3D FPFH + RANSAC + ICP"}
+# Each baseline as it is and refined (gave.refinement's names: o3d-fpfh+icp, "... + ICP").
+_BASE_LABELS = {"o3d-odometry": "Open3D RGB-D odometry", "o3d-fpfh": "Open3D FPFH + RANSAC"}
+LABELS = {join(b, r): row(label, r) for b, label in _BASE_LABELS.items() for r in REFINEMENTS}
+NAMES = tuple(LABELS)
 
 
 def available():
@@ -31,12 +35,12 @@ def available():
     return True
 
 
-def require():
-    """The open3d module, or an ImportError that says how to install it."""
+def require(needs="the Open3D baselines need"):
+    """The open3d module, or an ImportError that says how to install it ("`needs` open3d: ...")."""
     try:
         import open3d
     except ImportError as e:
-        raise ImportError("the Open3D baselines need open3d: pip install 'bilateral-slice-gave[baselines]' "
+        raise ImportError(f"{needs} open3d: pip install 'bilateral-slice-gave[baselines]' "
                           "(open3d-cpu; on Debian also apt-get install libusb-1.0-0)"
                           + (f" ({e})" if "libusb" in str(e) else "")) from None
     return open3d
@@ -66,6 +70,13 @@ def rgbd_odometry(rgb0, depth0, rgb1, depth1, K):
         _rgbd(rgb0, depth0), _rgbd(rgb1, depth1), _intrinsic(K, H, W), np.eye(4),
         o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm(), o3d.pipelines.odometry.OdometryOption())
     return np.asarray(trans)[:3]
+
+
+def points(depth, K):
+    """The points (N, 3) float64 of a depth map (1, H, W) where it has depth, with K (3, 3):
+    the clouds that FPFH and ICP register."""
+    p = backproject(depth[None].double().cpu(), torch.as_tensor(K).double().cpu()[None])[0]
+    return p[depth.flatten().cpu() > 0].numpy()
 
 
 def _cloud(points, voxel):
@@ -118,14 +129,10 @@ def register(name, rgb0, depth0, rgb1, depth1, K, seed=0):
     """Rt (3, 4) float64 of the baseline `name` (one of NAMES) for one pair."""
     if name not in NAMES:
         raise ValueError(f"unknown Open3D baseline {name!r}; choose from {NAMES}")
-
-    def points(depth):
-        p = backproject(depth[None].double().cpu(), K[None].double().cpu())[0]
-        return p[depth.flatten().cpu() > 0].numpy()
-
-    p0, p1 = points(depth0), points(depth1)
-    if name.startswith("o3d-odometry"):
+    method, refine = split(name)
+    p0, p1 = points(depth0, K), points(depth1, K)
+    if method == "o3d-odometry":
         Rt = rgbd_odometry(rgb0, depth0, rgb1, depth1, K.cpu())
     else:
         Rt = fpfh_ransac(p0, p1, seed)
-    return icp_refine(p0, p1, Rt) if name.endswith("+icp") else Rt
+    return refine_pose(refine, p0, p1, Rt)
