@@ -5,9 +5,10 @@ encoder on RGB and on RGB-D, gave.urr), and the fusion ablations "concat" (GAVE'
 on RGB-D concatenated at the input), "none" and "affine", each trained unsupervised with
 the same budget and seeds, evaluated by the same code (boosted alignment) on held-out
 pairs of each dataset, with SIFT + RANSAC, the identity pose and (where open3d is
-installed) Open3D's odometry and FPFH + RANSAC, each also refined by ICP, as rows. Writes per-run
-records, mean and spread over seeds (Markdown + JSON) and CDF plots of rotation and
-translation errors into --out."""
+installed) Open3D's odometry and FPFH + RANSAC, each also refined by ICP, as rows; with
+--refine icp every method and baseline has its "+ ICP" row. Writes per-run records, mean
+and spread over seeds (Markdown + JSON) and CDF plots of rotation and translation errors
+into --out."""
 
 import argparse
 import dataclasses
@@ -19,7 +20,7 @@ import time
 import numpy as np
 import torch
 
-from . import evaluate, open3d_baselines
+from . import evaluate, open3d_baselines, refinement
 from .checkpoint import LAST, load_model, pick_device
 from .clone import SEVEN_SCENES
 from .config import MAX_SIZE, DataConfig, TrainConfig, device_flag, whole_number
@@ -111,7 +112,9 @@ def markdown(table, verdict, args, device):
     lines = [f"# GAVE vs UR&R, miniature ({args.steps} steps of batch {args.batch_size} at {args.size}x{args.size}, "
              f"seeds {args.seeds}, {device})", "",
              "Mean ± standard deviation over seeds; rotation in degrees, translation in cm, Chamfer x 1e-3, "
-             "accuracies in percent; boosted alignment (100 x 20).", ""]
+             "accuracies in percent; boosted alignment (100 x 20)."
+             + (f" A row '... + ICP' is its method's poses refined by point-to-plane ICP (--refine {args.refine})."
+                if args.refine != "none" else ""), ""]
     for dataset, rows in table.items():
         lines += [f"## {dataset}", "", "| method | seeds | " + " | ".join(KEYS) + " |", "|" + "---|" * (len(KEYS) + 2)]
         for method, e in rows.items():
@@ -179,6 +182,7 @@ def _parser():
     p.add_argument("--baselines", default=None,
                    help=f"comma-separated rows from {list(BASELINE_ROWS)} ('' for none; default: sift and identity, "
                         f"and the Open3D ones where open3d is installed)")
+    refinement.add_flag(p, refinement.ROWS_HELP)
     return add_debug_flag(p)
 
 
@@ -186,9 +190,12 @@ def _parser():
 BASELINE_ROWS = {"sift": "SIFT + RANSAC", "identity": "identity", **open3d_baselines.LABELS}
 
 
-def baseline_methods(names, device):
-    """{row name: evaluate() method} of the baselines named (keys of BASELINE_ROWS)."""
-    return {BASELINE_ROWS[name]: method for name, method in evaluate.methods_for({}, names, device).items()}
+def baseline_methods(names, device, refine="none"):
+    """{row name: evaluate() method} of the baselines named (keys of BASELINE_ROWS), with
+    refine "icp" each followed by its "+ ICP" row (evaluate.with_refined: an Open3D one's
+    is its "+icp" baseline's row)."""
+    rows = {BASELINE_ROWS[name]: method for name, method in evaluate.methods_for({}, names, device).items()}
+    return evaluate.with_refined(rows, refine)
 
 
 def run(argv=None):
@@ -227,6 +234,10 @@ def run(argv=None):
             open3d_baselines.require()
         except ImportError as e:
             parser.error(f"argument --baselines: {e}")
+    try:
+        refinement.require(args.refine)
+    except ImportError as e:
+        parser.error(f"argument --{e}")
     device = pick_device(args.device)
     if args.amp and device.type != "cuda":
         parser.error(f"argument --amp: needs a CUDA device (bfloat16 autocast), not {device}")
@@ -239,25 +250,33 @@ def run(argv=None):
         per_pair[dataset] = {}
         pairs = {}  # seed -> the training pairs, loaded once for all methods
         for method in methods:
-            pooled = {"rotation": [], "translation": []}
+            name = METHODS[method][0]
+            pooled = {}  # row (the method's, and with --refine its refined one): errors of every seed's pairs
             for seed in seeds:
-                done = sum(r["seed"] is not None for r in records)
+                done = sum("train_wall_s" in r for r in records)  # the training runs so far
                 print(f"[compare] {done + 1}/{total}: {dataset} / {method} / seed {seed}", file=sys.stderr)
                 if seed not in pairs:
                     pairs[seed] = training_set(train_config(dataset, method, seed, args, device),
                                                progress=not args.quiet)
                 rec = run_one(dataset, method, seed, args, device, pairs[seed])
                 model = load_model(rec["checkpoint"]).to(device)
-                res = evaluate.evaluate({"m": evaluate.ModelMethod(model, "boost", seed)}, test, device,
-                                        progress=False, per_pair=True)["m"]
-                for k in pooled:
-                    pooled[k] += res["per_pair"][k]
-                rec["metrics"] = {k: v for k, v in res.items() if k != "per_pair"}
-                records.append(rec)
+                rows = evaluate.with_refined({name: evaluate.ModelMethod(model, "boost", seed)}, args.refine)
+                results = evaluate.evaluate(rows, test, device, progress=False, per_pair=True)
+                for row, res in results.items():
+                    for k in ("rotation", "translation"):
+                        pooled.setdefault(row, {"rotation": [], "translation": []})[k] += res["per_pair"][k]
+                    metrics = {k: v for k, v in res.items() if k != "per_pair"}
+                    if row == name:
+                        rec["metrics"] = metrics
+                        records.append(rec)
+                    else:  # the refined poses of this run's model
+                        records.append({"dataset": dataset, "method": row, "seed": seed, "refine": args.refine,
+                                        "refines": name, "checkpoint": rec["checkpoint"], "metrics": metrics})
                 with open(os.path.join(args.out, "runs.json"), "w", encoding="utf-8") as f:  # after every run: nothing lost
                     json.dump(records, f, indent=2)
-            per_pair[dataset][METHODS[method][0]] = pooled
-        base = evaluate.evaluate(baseline_methods(baselines, device), test, device, progress=False, per_pair=True)
+            per_pair[dataset].update(pooled)
+        base = evaluate.evaluate(baseline_methods(baselines, device, args.refine), test, device, progress=False,
+                                 per_pair=True)
         for name, res in base.items():
             per_pair[dataset][name] = {k: res["per_pair"][k] for k in ("rotation", "translation")}
             records.append({"dataset": dataset, "method": name, "seed": None,

@@ -1,7 +1,8 @@
 """Evaluation: python -m gave.evaluate --checkpoint runs/gave/last.pt --baselines identity,sift
 
 Every method (trained checkpoints, the authors' released GAVE checkpoints, and the
-identity, oracle, SIFT + RANSAC and Open3D baselines) runs on the same pairs; prints the
+identity, oracle, SIFT + RANSAC and Open3D baselines) runs on the same pairs, and with
+--refine icp each also refined by ICP (a row "NAME + ICP" after its own); prints the
 paper's Table 1 (pose and Chamfer accuracies and errors) and Table 2 (feature match
 recall, correspondence accuracy) layouts as Markdown and writes them as JSON and CSV."""
 
@@ -17,7 +18,7 @@ import torch
 from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
-from . import metrics, open3d_baselines
+from . import metrics, open3d_baselines, refinement
 from bilateral_slice import BACKENDS
 
 from .checkpoint import load_model, pick_device
@@ -124,21 +125,89 @@ def sift_method(seed):
 
 def open3d_method(name, seed, resolution="eval"):
     """An Open3D baseline (gave.open3d_baselines.NAMES) as an evaluate() method, on the pairs
-    at the evaluation size or (resolution "full") at the frames' own resolution."""
+    at the evaluation size or (resolution "full") at the frames' own resolution; one
+    named "+icp" is its baseline's method Refined."""
+    base, refine = refinement.split(name)
+    if refine != "none":
+        return Refined(open3d_method(base, seed, resolution), refine)
+
     def method(b, batch_index):
         pairs = b["full"] if resolution == "full" else b
         Rts = [torch.tensor(open3d_baselines.register(
             name, pairs["rgb0"][k], pairs["depth0"][k], pairs["rgb1"][k], pairs["depth1"][k], pairs["K"][k],
             seed + batch_index * 1000 + k)) for k in range(b["Rt"].shape[0])]
         return torch.stack(Rts), None
+    method.resolution = resolution  # where a refinement of its poses takes its points
     return method
+
+
+class Refined:
+    """A method's poses refined (gave.refinement: "icp") as an evaluate() method: each pair's
+    pose refined on the points of the pairs the method ran on (its `resolution`: "full"
+    for an Open3D baseline at the frames' own, else those of the batch). It returns no
+    matches: the correspondences are the method's (its own Table 2 row)."""
+
+    def __init__(self, method, refine):
+        refinement.require(refine)  # here, not at the first pair: icp without open3d is named before any work
+        if refine == "none":
+            raise ValueError("Refined: refine 'none' refines nothing; use the method itself")
+        self.method, self.refine = method, refine
+        self.resolution = getattr(method, "resolution", "eval")
+
+    def refined(self, b, output):
+        """(Rt (B, 3, 4) float64, None): the poses of the method's output (Rt, matches) on
+        the batch b, refined."""
+        Rt = output[0].detach().cpu().double()
+        pairs = b["full"] if self.resolution == "full" else b
+        out = []
+        for k in range(len(Rt)):
+            p0, p1 = (open3d_baselines.points(pairs[f"depth{v}"][k], pairs["K"][k]) for v in (0, 1))
+            out.append(torch.tensor(refinement.refine_pose(self.refine, p0, p1, Rt[k].numpy())))
+        return torch.stack(out), None
+
+    def __call__(self, b, batch_index):
+        return self.refined(b, self.method(b, batch_index))
+
+
+def with_refined(methods, refine, rows=None):
+    """methods ({row: evaluate() method}) with, after each row (of `rows`; default every
+    one) that is not refined yet, that row's method Refined by `refine` as the row
+    gave.refinement.row names ("GAVE" -> "GAVE + ICP"); none where that refinement of the
+    method is a row already (o3d-fpfh beside o3d-fpfh+icp). Refine "none" adds nothing. A
+    new row's name taken by another row is a ConfigError."""
+    refinement.check(refine)
+    if refine == "none":
+        return dict(methods)
+    already = {id(m.method) for m in methods.values() if isinstance(m, Refined) and m.refine == refine}
+    out = {}
+    for name, method in methods.items():
+        out[name] = method
+        if (rows is None or name in rows) and not isinstance(method, Refined) and id(method) not in already:
+            new = refinement.row(name, refine)
+            if new in methods:
+                raise ConfigError(f"--refine {refine}: the row {name!r} refined is the row {new!r}, a name another "
+                                  f"row has: name the rows otherwise (--checkpoint NAME=PATH)")
+            out[new] = Refined(method, refine)
+    return out
+
+
+def _output(method, b, batch_index, outputs):
+    """method's (Rt, matches) on the batch, each method run once a batch (outputs: {id of a
+    method: its output}): a Refined row refines the very poses of its method's row, which
+    a second run could change (Open3D's RANSAC runs on several threads)."""
+    if id(method) not in outputs:
+        outputs[id(method)] = (method.refined(b, _output(method.method, b, batch_index, outputs))
+                               if isinstance(method, Refined) else method(b, batch_index))
+    return outputs[id(method)]
 
 
 def evaluate(methods, dataset, device, batch_size=8, progress=True, per_pair=False):
     """{method: flat dict of the paper's metrics} over every pair of `dataset` (with
-    per_pair, also "per_pair": each pair's rotation, translation and Chamfer errors).
+    per_pair, also "per_pair": each pair's rotation, translation and Chamfer errors; a
+    Refined row's dict also says "refine": its refinement).
     methods: {name: callable(batch, batch_index) -> (Rt (B, 3, 4), matches or None)},
-    matches per pair (p0 (M, 3), p1 (M, 3), uv1 (M, 2))."""
+    matches per pair (p0 (M, 3), p1 (M, 3), uv1 (M, 2)); each runs once a batch, however
+    many rows (Refined ones included) share it."""
     rows = {name: {"rot": [], "trans": [], "chamfer": [], "corr": [], "fmr": []} for name in methods}
     loader = DataLoader(dataset, batch_size)
     bar = tqdm(total=len(dataset) * len(methods), disable=not progress, unit="pair", file=sys.stderr)
@@ -147,8 +216,9 @@ def evaluate(methods, dataset, device, batch_size=8, progress=True, per_pair=Fal
         p0, p1 = backproject(b["depth0"], b["K"]).cpu(), backproject(b["depth1"], b["K"]).cpu()
         v0, v1 = (b["depth0"][:, 0] > 0).flatten(1).cpu(), (b["depth1"][:, 0] > 0).flatten(1).cpu()
         Rt_gt = b["Rt"].cpu().double()
+        outputs = {}
         for name, method in methods.items():
-            Rt, matches = method(b, bi)
+            Rt, matches = _output(method, b, bi, outputs)
             Rt = Rt.cpu().double()
             r = rows[name]
             r["rot"].append(metrics.rotation_error(Rt[:, :, :3], Rt_gt[:, :, :3]))
@@ -176,6 +246,8 @@ def evaluate(methods, dataset, device, batch_size=8, progress=True, per_pair=Fal
         rot, trans, cham = torch.cat(r["rot"]), torch.cat(r["trans"]), torch.cat(r["chamfer"])
         s = metrics.summary(rot, trans, cham)
         s["pairs"] = len(dataset)
+        if isinstance(methods[name], Refined):
+            s["refine"] = methods[name].refine
         if per_pair:
             s["per_pair"] = {"rotation": rot.flatten().tolist(), "translation": trans.flatten().tolist(),
                              "chamfer": cham.flatten().tolist()}
@@ -252,6 +324,7 @@ def _parser():
     p.add_argument("--baselines", default="identity,sift", help=f"comma-separated, from {BASELINES} ('' for none)")
     p.add_argument("--open3d-resolution", choices=OPEN3D_RESOLUTIONS, default="eval",
                    help="the Open3D baselines' frames: at the evaluation size (default) or the frames' own (full)")
+    refinement.add_flag(p, refinement.ROWS_HELP)
     add_options(p, DataConfig, EVAL_DATA)
     p.add_argument("--limit", type=whole_number(1), default=None, help="evaluate the first N pairs only")
     p.add_argument("--batch-size", type=whole_number(1), default=8)
@@ -292,16 +365,21 @@ def checkpoint_rows(specs):
     return rows
 
 
-def methods_for(checkpoints, baselines, device, alignment="boost", backend="auto", seed=0, open3d_resolution="eval"):
-    """{row name: method} of checkpoints ({name: path}) and baselines (names of BASELINES);
+def methods_for(checkpoints, baselines, device, alignment="boost", backend="auto", seed=0, open3d_resolution="eval",
+                refine="none"):
+    """{row name: method} of checkpoints ({name: path}) and baselines (names of BASELINES),
+    with refine "icp" each row followed by its method refined (with_refined: "NAME + ICP");
     an Open3D baseline at the frames' own resolution gets the row "NAME (full resolution)".
-    Every row name is one method's: a checkpoint's row named as a baseline's, or a baseline
-    given twice, is a ConfigError (before any model loads)."""
+    An Open3D baseline "+icp" is the method of its baseline without, Refined: where both
+    are rows, that method runs once for both. Every row name is one method's: a
+    checkpoint's row named as a baseline's or as a refined row, or a baseline given twice,
+    is a ConfigError (before any model loads)."""
     unknown = [b for b in baselines if b not in BASELINES]
     if unknown:
         raise ValueError(f"unknown baselines {unknown}; choose from {BASELINES}")
     if open3d_resolution not in OPEN3D_RESOLUTIONS:
         raise ValueError(f"open3d_resolution must be one of {OPEN3D_RESOLUTIONS}, got {open3d_resolution!r}")
+    refinement.require(refine)
     rows = {b: b if b not in open3d_baselines.NAMES or open3d_resolution == "eval" else f"{b} (full resolution)"
             for b in baselines}
     twice = sorted({b for b in baselines if baselines.count(b) > 1})
@@ -311,15 +389,27 @@ def methods_for(checkpoints, baselines, device, alignment="boost", backend="auto
     if clash:  # one row would silently replace the other
         raise ConfigError(f"--checkpoint: the row name {clash[0]!r} ({checkpoints[clash[0]]}) is also a baseline's "
                           f"row: name the checkpoint's row otherwise, --checkpoint NAME=PATH")
+    made = {}  # baseline name: its method
+
+    def method_of(b):
+        if b not in made:
+            base, refine_b = refinement.split(b)
+            if refine_b != "none":
+                made[b] = Refined(method_of(base), refine_b)
+            elif b in open3d_baselines.NAMES:
+                open3d_baselines.require()
+                made[b] = open3d_method(b, seed, open3d_resolution)
+            else:
+                made[b] = sift_method(seed) if b == "sift" else fixed_pose_method(b)
+        return made[b]
+
+    baseline_methods = {name: method_of(b) for b, name in rows.items()}
+    # The refined rows' names checked before a model loads: a placeholder for each checkpoint's method.
+    with_refined({**{name: object() for name in checkpoints}, **baseline_methods}, refine)
     methods = {name: ModelMethod(load_model(path, backend).to(device), alignment, seed)
                for name, path in checkpoints.items()}
-    for b, name in rows.items():
-        if b in open3d_baselines.NAMES:
-            open3d_baselines.require()
-            methods[name] = open3d_method(b, seed, open3d_resolution)
-        else:
-            methods[name] = sift_method(seed) if b == "sift" else fixed_pose_method(b)
-    return methods
+    methods.update(baseline_methods)
+    return with_refined(methods, refine)
 
 
 def evaluate_and_write(methods, data, device, out, title, seed=0, limit=None, batch_size=8, full_resolution=False):
@@ -341,6 +431,10 @@ def run(argv=None):
     """The command line's work; returns {method: metrics}."""
     parser = _parser()
     args = parser.parse_args(argv)
+    try:
+        refinement.require(args.refine)  # before any model loads or pair is read
+    except ImportError as e:
+        parser.error(f"--{e}")
     data = data_from_args(args, EVAL_DATA, parser)
     baselines = [b for b in args.baselines.split(",") if b]
     if not args.checkpoint and not baselines:
@@ -360,7 +454,7 @@ def run(argv=None):
     device = pick_device(args.device)
     try:
         methods = methods_for(checkpoints, baselines, device, args.alignment, args.backend, args.seed,
-                              args.open3d_resolution)
+                              args.open3d_resolution, args.refine)
     except (ValueError, ImportError) as e:  # a bad checkpoint or baseline name
         parser.error(str(e))
     title = (f"Evaluation on {data.dataset} ({data.split}, {{pairs}} pairs, {data.size}x{data.size}, "
