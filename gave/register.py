@@ -8,7 +8,9 @@
 
 Methods (METHODS): gave (the committed GAVE's correspondences and the randomized weighted
 Procrustes, gave.evaluate's ModelMethod), gave+icp (refined by gave.open3d_baselines'
-point-to-plane ICP), sift (SIFT + RANSAC), o3d-fpfh+icp and o3d-odometry (Open3D). Every
+point-to-plane ICP), sift (SIFT + RANSAC), o3d-fpfh+icp and o3d-odometry (Open3D). --refine
+icp (refine="icp") refines any method's pose by that ICP (gave.refinement): gave so refined
+is gave+icp, sift so refined sift+icp; a method already "+icp" is refined once. Every
 method sees the pair as gave.evaluate does: resized so that the shorter side is `size`
 (128, the committed model's) and centre-cropped to a square, so that a pose here equals
 gave.evaluate's for the same pair, model and seed.
@@ -44,7 +46,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from . import evaluate, open3d_baselines, trajectory
+from . import evaluate, open3d_baselines, refinement, trajectory
 from .checkpoint import load_model, pick_device
 from .cloud import Fusion, write_ply
 from .config import ConfigError, device_flag, parse_intrinsics, whole_number
@@ -52,7 +54,6 @@ from .data import readers
 from .data.io import DataError, Frame, pinhole_problem, read_color, read_depth, read_intrinsics
 from .data.pairs import resize_crop
 from .errors import UserError, add_debug_flag, reported
-from .geometry import backproject
 from .run_folder import owned, require_writable
 from .sift import INLIER_M
 
@@ -94,7 +95,7 @@ def default_checkpoint():
 @dataclasses.dataclass
 class PairResult:
     """What a registration measured besides the pose: inliers (matches within 5 cm under the
-    pose, for the methods that match: gave, gave+icp, sift) out of matches, fitness (the
+    pose, for the methods that match: gave, sift, either refined) out of matches, fitness (the
     share of frame 0's points with a frame-1 point within 5 cm after the pose, every method)
     and the seconds it took."""
 
@@ -174,11 +175,6 @@ def prepare_frame(rgb, depth, K, depth_scale, size, names=("rgb", "depth")):
     return rgb, torch.tensor(metres, dtype=torch.float32)[None], K
 
 
-def _points(depth, K):
-    p = backproject(depth[None].double().cpu(), torch.as_tensor(K)[None].double())[0]
-    return p[depth.flatten().cpu() > 0].numpy()
-
-
 def _fitness(p0, p1, Rt):
     from scipy.spatial import cKDTree
 
@@ -188,33 +184,38 @@ def _fitness(p0, p1, Rt):
 
 
 class Registrar:
-    """Registers pairs with one method; loads the model once (the methods gave, gave+icp).
-    The randomized parts are seeded by seed and the pair's index (as gave.evaluate seeds
-    a run of batch size 1), so that the same call gives the same pose. The GAVE methods
-    encode each distinct frame once (gave.evaluate.ViewFeatures), so registering a
-    sequence frame to frame costs one encoding a pair."""
+    """Registers pairs with one method, refined by `refine` (gave.refinement: "icp" on top of
+    any method; a method named "+icp" is its method refined so); loads the model once (the
+    GAVE methods). `method` is then the name of what it registers with (gave with refine
+    icp: gave+icp), `base` the method it refines and `refine` the refinement. The
+    randomized parts are seeded by seed and the pair's index (as gave.evaluate seeds a run
+    of batch size 1), so that the same call gives the same pose. The GAVE methods encode
+    each distinct frame once (gave.evaluate.ViewFeatures), so registering a sequence frame
+    to frame costs one encoding a pair."""
 
     def __init__(self, method=DEFAULT_METHOD, checkpoint=None, device=None, size=DEFAULT_SIZE, seed=0,
-                 backend="auto"):
+                 backend="auto", refine="none"):
         if method not in METHODS:
             raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
         if size < 16 or size % 8:
             raise ValueError(f"size: expected a multiple of 8 of at least 16, got {size!r}")
-        self.method, self.size, self.seed = method, size, seed
+        self.base, self.refine = refinement.combine(method, refine)
+        self.method, self.size, self.seed = refinement.join(self.base, self.refine), size, seed
         self.device = pick_device("auto" if device is None else str(device))
-        if method.startswith("o3d") or method == "gave+icp":
+        if method.startswith("o3d") or refinement.split(method)[1] != "none":
             try:
                 open3d_baselines.require()
             except ImportError as e:
                 raise ImportError(f"method {method}: {e}; or choose a method without Open3D: gave or sift") from None
+        refinement.require(self.refine)  # refine= on a method that needs no Open3D itself
         self.checkpoint = None
-        if method.startswith("gave"):
+        if self.base == "gave":
             self.checkpoint = checkpoint or default_checkpoint()
             self._method = evaluate.ModelMethod(load_model(self.checkpoint, backend).to(self.device), "boost", seed)
-        elif method == "sift":
+        elif self.base == "sift":
             self._method = evaluate.sift_method(seed)
-        else:
-            self._method = evaluate.open3d_method(method, seed)
+        else:  # unrefined: register_prepared refines every method's pose alike
+            self._method = evaluate.open3d_method(self.base, seed)
 
     def register(self, rgb0, depth0, rgb1, depth1, K, depth_scale=1000.0, index=0):
         """(pose (4, 4) float64 mapping frame 0's points into frame 1's camera, PairResult)
@@ -230,13 +231,13 @@ class Registrar:
                                       index)
 
     def register_prepared(self, view0, view1, index=0, gave=None):
-        """register() of two prepare_frame() results. gave: for the method gave+icp, the
-        (pose, PairResult) of the method gave on this pair (same checkpoint, size, seed and
-        index), refined instead of computed again (a sequence run with both methods);
-        its seconds count in the result's."""
+        """register() of two prepare_frame() results. gave: for a refined method (gave+icp),
+        the (pose, PairResult) of its method unrefined (gave) on this pair (same checkpoint,
+        size, seed and index), refined instead of computed again (a sequence run with both
+        methods); its seconds count in the result's."""
         start = time.perf_counter()
         (r0, d0, K), (r1, d1, _) = view0, view1
-        if gave is not None and self.method == "gave+icp":
+        if gave is not None and self.refine != "none":
             Rt, matched, before = gave[0][:3], gave[1].matched, gave[1].seconds
         else:
             b = {"rgb0": r0[None], "depth0": d0[None], "rgb1": r1[None], "depth1": d1[None],
@@ -245,9 +246,8 @@ class Registrar:
             Rt, matches = self._method(b, index)
             Rt, before = Rt[0].detach().cpu().double().numpy(), 0.0
             matched = None if matches is None else [m.detach().cpu().double().numpy() for m in matches[0][:2]]
-        p0, p1 = _points(d0, K), _points(d1, K)
-        if self.method == "gave+icp":
-            Rt = open3d_baselines.icp_refine(p0, p1, Rt)
+        p0, p1 = open3d_baselines.points(d0, K), open3d_baselines.points(d1, K)
+        Rt = refinement.refine_pose(self.refine, p0, p1, Rt)
         result = PairResult(self.method)
         result.matched = matched  # (frame 0's, frame 1's matched points); not a field: not in the JSON
         if matched is not None:
@@ -262,12 +262,14 @@ class Registrar:
 
 
 def register_pair(rgb0, depth0, rgb1, depth1, K, method=DEFAULT_METHOD, checkpoint=None, device=None,
-                  depth_scale=1000.0, size=DEFAULT_SIZE, seed=0):
+                  depth_scale=1000.0, size=DEFAULT_SIZE, seed=0, refine="none"):
     """The 4x4 float64 pose that maps frame 0's points into frame 1's camera and a
     PairResult, by `method` (METHODS; the default and the checkpoint: see the module's
-    docstring). Inputs as Registrar.register takes them; a Registrar registers many pairs
-    with the model loaded once."""
-    return Registrar(method, checkpoint, device, size, seed).register(rgb0, depth0, rgb1, depth1, K, depth_scale)
+    docstring) refined by `refine` ("icp" or "none", Registrar's). Inputs as
+    Registrar.register takes them; a Registrar registers many pairs with the model loaded
+    once."""
+    return Registrar(method, checkpoint, device, size, seed, refine=refine).register(rgb0, depth0, rgb1, depth1, K,
+                                                                                   depth_scale)
 
 
 # --- sequences
@@ -316,8 +318,9 @@ def _read_frame(frame, depth_scale):
 def register_sequence(frames, registrar, depth_scale=None, progress=True, fusion=None, gave=None):
     """Relative poses of each frame to the one before it in `frames` (N - 1, 4, 4), and the
     PairResults; fusion (a gave.cloud.Fusion), where given, gets every frame at its own
-    resolution along the chained trajectory. gave: the method gave's (relative poses,
-    results) on these frames, which the method gave+icp refines (Registrar.register_prepared)."""
+    resolution along the chained trajectory. gave: for a refined registrar (gave+icp), its
+    unrefined method's (gave's) (relative poses, results) on these frames, which it refines
+    (Registrar.register_prepared)."""
     from tqdm import tqdm
 
     if len(frames) < 2:
@@ -381,12 +384,23 @@ def _write_json(path, obj):
     os.replace(tmp, path)
 
 
+def refined_names(methods, refine):
+    """The name of each method (METHODS) refined by `refine` (Registrar.method: gave with icp
+    is gave+icp); a ValueError where two methods would then be one."""
+    names = [refinement.join(*refinement.combine(m, refine)) for m in methods]
+    for name in names:
+        same = [m for m, n in zip(methods, names) if n == name]
+        if len(same) > 1:
+            raise ValueError(f"{' and '.join(same)} refined by {refine} are one method, {name}: give one of them")
+    return names
+
+
 def run_sequence(folder, methods, out, dataset="auto", spacing=1, checkpoint=None, device=None, size=DEFAULT_SIZE,
-                 seed=0, depth_scale=None, voxel=CLOUD_VOXEL_M, progress=True):
+                 seed=0, depth_scale=None, voxel=CLOUD_VOXEL_M, progress=True, refine="none"):
     """Every method along the sequence (every `spacing`-th frame, each to the one before),
-    its files in `out` (trajectory.txt, cloud.ply: in out/<method>/ where there are several
-    methods; metrics.json, metrics.md and trajectory.png in out); returns metrics.json's
-    dict."""
+    refined by `refine` (named as refined_names says), its files in `out` (trajectory.txt,
+    cloud.ply: in out/<method>/ where there are several methods; metrics.json, metrics.md
+    and trajectory.png in out); returns metrics.json's dict."""
     frames, stamps = sequence_frames(folder, dataset)
     frames, stamps = frames[::spacing], stamps[::spacing]
     if len(frames) < 2:
@@ -394,15 +408,20 @@ def run_sequence(folder, methods, out, dataset="auto", spacing=1, checkpoint=Non
     truth = np.stack([f.pose for f in frames]) if all(f.pose is not None for f in frames) else None
     if truth is not None:
         truth = np.linalg.inv(truth[0]) @ truth  # the first camera is the world, as in the estimate
+    names = dict(zip(methods, refined_names(methods, refine)))
+    methods = list(names.values())
     metrics, estimates, runs = {}, {}, {}
-    for method in sorted(methods, key=lambda m: m != "gave"):  # gave first: gave+icp refines its poses
-        registrar = Registrar(method, checkpoint, device, size, seed)
+    # The unrefined first: a refined method refines the poses of its method where that ran too (gave, gave+icp).
+    for given in sorted(names, key=lambda m: refinement.split(names[m])[1] != "none"):
+        registrar = Registrar(given, checkpoint, device, size, seed, refine=refine)
+        method = registrar.method
         where = out if len(methods) == 1 else os.path.join(out, method)
         os.makedirs(where, exist_ok=True)
         fusion = Fusion(voxel)
         start = time.perf_counter()
+        unrefined = runs.get(registrar.base) if registrar.refine != "none" else None
         relative, results = runs[method] = register_sequence(frames, registrar, depth_scale, progress, fusion,
-                                                             runs.get("gave") if method == "gave+icp" else None)
+                                                             unrefined)
         seconds = sum(r.seconds for r in results)
         estimates[method] = trajectory.chain(relative)
         trajectory.write_tum(os.path.join(where, "trajectory.txt"), stamps, estimates[method])
@@ -436,6 +455,7 @@ def _parser():
     common.add_argument("--device", type=device_flag, default="auto", help="auto | cpu | cuda | cuda:N")
     common.add_argument("--seed", type=whole_number(0), default=0)
     common.add_argument("--overwrite", action="store_true", help="write over the files of an existing --out")
+    refinement.add_flag(common)
     add_debug_flag(common)
     pair = sub.add_parser("pair", parents=[common], help="the pose between two RGB-D frames")
     for name in ("rgb0", "depth0", "rgb1", "depth1"):
@@ -478,6 +498,10 @@ def _pair(args, parser):
         fx, fy, cx, cy = parse_intrinsics(args.intrinsics)
     except ValueError as e:
         parser.error(f"--intrinsics: {e}")
+    try:
+        refinement.require(args.refine)  # before the frames are read and --out checked
+    except ImportError as e:
+        parser.error(f"--{e}")
     _positive(parser, "--depth-scale", args.depth_scale)
     if args.out:
         _check_out(args.out, args.overwrite)
@@ -494,8 +518,8 @@ def _pair(args, parser):
     except OptionError as e:
         parser.error(f"{e.option}: {e}")
     try:
-        registrar = Registrar(args.method, args.checkpoint, args.device, args.size, args.seed)
-    except ImportError as e:
+        registrar = Registrar(args.method, args.checkpoint, args.device, args.size, args.seed, refine=args.refine)
+    except ImportError as e:  # "method ...: " or "refine ...: " and what to install
         parser.error(f"--{e}")
     pose, result = registrar.register_prepared(*views)
     with np.printoptions(precision=6, suppress=True):
@@ -514,19 +538,28 @@ def _sequence(args, parser):
     methods = args.methods.split(",") if args.methods else [args.method or DEFAULT_METHOD]
     if any(m not in METHODS for m in methods) or len(set(methods)) != len(methods):
         parser.error(f"--methods: expected distinct names from {', '.join(METHODS)}, got {args.methods!r}")
+    try:
+        refined_names(methods, args.refine)
+    except ValueError as e:
+        parser.error(f"--refine {args.refine}: --methods: {e}")
     _positive(parser, "--depth-scale", args.depth_scale)
     _positive(parser, "--voxel", args.voxel)
-    if any(m.startswith("o3d") or m == "gave+icp" for m in methods):
+    if any(m.startswith("o3d") or refinement.split(m)[1] != "none" for m in methods):
         try:
             open3d_baselines.require()
         except ImportError as e:
             parser.error(f"--methods: {e}")
+    try:
+        refinement.require(args.refine)
+    except ImportError as e:
+        parser.error(f"--{e}")
     _check_out(args.out, args.overwrite)
     sequence_frames(args.dir, args.dataset)  # the folder's errors before the run folder exists
     with owned(args.out):
         require_writable(args.out)
         info, md = run_sequence(args.dir, methods, args.out, args.dataset, args.spacing, args.checkpoint,
-                                args.device, args.size, args.seed, args.depth_scale, args.voxel, not args.quiet)
+                                args.device, args.size, args.seed, args.depth_scale, args.voxel, not args.quiet,
+                                args.refine)
     evaluate.print_text(md)
     print(f"wrote {args.out}: metrics.json, metrics.md, trajectory.png, trajectory.txt and cloud.ply"
           + (" per method" if len(methods) > 1 else ""), file=sys.stderr)
