@@ -2,8 +2,9 @@
 
 A short unsupervised GAVE training on the embedded synthetic dataset, then evaluation on
 held-out synthetic scenes against the identity pose, SIFT + RANSAC and (where open3d is
-installed) Open3D's RGB-D odometry and FPFH + RANSAC, each also refined by ICP, ending with the
-metric tables and where the checkpoint, logs and tables went. Defaults take a few
+installed) Open3D's RGB-D odometry and FPFH + RANSAC, each also refined by ICP, as is the
+trained GAVE (the row "GAVE + ICP": gave.register's method gave+icp with this checkpoint),
+ending with the metric tables and where the checkpoint, logs and tables went. Defaults take a few
 minutes on a 2-core CPU; on a GPU raise --steps and --size."""
 
 import argparse
@@ -62,12 +63,13 @@ def main(argv=None):
         train(config)
     except FileExistsError as e:
         p.error(f"{e} (the demo: --overwrite)")
-    baselines = ["identity", "sift"]
+    baselines, refine = ["identity", "sift"], "none"
     try:
         open3d_baselines.require()
         baselines += list(open3d_baselines.NAMES)
+        refine = "icp"
     except ImportError as e:
-        print(f"[demo] no Open3D rows: {e}", file=sys.stderr)
+        print(f"[demo] no Open3D rows (nor GAVE + ICP): {e}", file=sys.stderr)
     print("[demo] 2/2 evaluating on held-out synthetic scenes against the identity, SIFT + RANSAC"
           + (" and Open3D" if len(baselines) > 2 else ""), file=sys.stderr)
     results_dir = os.path.join(args.out, "eval")
@@ -76,7 +78,8 @@ def main(argv=None):
         checkpoints[PRETRAINED_ROW] = args.pretrained
     device = pick_device(args.device)
     data = DataConfig(dataset="synthetic", split="test", size=args.size, scenes=args.eval_scenes, pairs_per_scene=4)
-    methods = evaluate.methods_for(checkpoints, baselines, device, "boost", seed=args.seed)
+    methods = evaluate.with_refined(evaluate.methods_for(checkpoints, baselines, device, "boost", seed=args.seed),
+                                    refine, rows=["GAVE"])
     evaluate.evaluate_and_write(methods, data, device, results_dir,
                                 f"Evaluation on synthetic (test, {{pairs}} pairs, {args.size}x{args.size}, "
                                 f"boost alignment)", seed=args.seed)
