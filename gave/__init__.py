@@ -4,6 +4,7 @@ Modules: encoder (GAVE), depth (preprocessing), checkpoint (released weights), u
 baseline encoders), models (encoders by name), geometry, correspondence, alignment,
 render, losses, metrics (the UR&R registration layers), pipeline (one registration step
 around an encoder), data (datasets), config, train, evaluate, sift (the SIFT baseline),
+open3d_baselines (Open3D's, and the ICP), refinement (that ICP on any method's pose: --refine),
 demo (the main job), and register (a user's own frames and sequences: register_pair,
 Registrar), with trajectory (TUM files, ATE, RPE) and cloud (fused PLY clouds).
 """
