@@ -21,8 +21,9 @@ best on the real sequences in ../shared/data (python -m gave.register sequence, 
 translation RMSE) and ATE RMSE. RealSense tabletop, 25 frames (every 2nd file): gave+icp 0.72
 degrees, 0.40 cm, ATE 0.89 cm; o3d-fpfh+icp 0.74, 0.42, 0.85; gave 1.80, 1.07, 6.28; sift 2.99,
 1.72, 2.76; o3d-odometry diverges (80 degrees). TUM fr3 cabinet, 58 keyframes: gave+icp 2.07
-degrees, 4.53 cm, ATE 7.9 cm; o3d-fpfh+icp 2.46, 6.45, 19.5 (RANSAC on several threads: 2.40, 6.29, 19.6 in another run); gave 4.76, 10.0, 71.0; sift 44.7,
-84.3, 142; o3d-odometry 28.0, 62.4, 211. Without open3d, choose gave (or sift).
+degrees, 4.53 cm, ATE 7.9 cm; o3d-fpfh+icp 2.46, 6.45, 19.5 (its RANSAC runs on several
+threads: 2.40, 6.29, 19.6 in another run); gave 4.76, 10.0, 71.0; sift 44.7, 84.3, 142;
+o3d-odometry 28.0, 62.4, 211. Without open3d, choose gave (or sift).
 
 The default checkpoint (DEFAULT_CHECKPOINT, package data in gave/weights/) is the committed
 GAVE trained at 128x128 on the first 70% of 7-Scenes RedKitchen (a byte copy of
