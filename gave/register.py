@@ -180,7 +180,8 @@ def _fitness(p0, p1, Rt):
     from scipy.spatial import cKDTree
 
     moved = p0 @ Rt[:3, :3].T + Rt[:3, 3]
-    dist = cKDTree(p1).query(moved, distance_upper_bound=FITNESS_M, workers=-1)[0]  # (12 of a card's 31 ms a pair on one core)
+    # every core: on one, this query took 12 of a card's 31 ms a pair
+    dist = cKDTree(p1).query(moved, distance_upper_bound=FITNESS_M, workers=-1)[0]
     return float(np.mean(dist < FITNESS_M))
 
 
